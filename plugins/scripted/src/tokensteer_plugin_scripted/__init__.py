@@ -1,0 +1,1 @@
+"""tokensteer-plugin-scripted."""

@@ -1,0 +1,89 @@
+"""Every Zenoh key expression the project uses. Nobody writes a key string anywhere else.
+
+Keys live under `<namespace>/tokensteer/v1/`. The namespace isolates deployments (and test runs)
+that share a Zenoh network; `v1` changes when a message contract breaks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+API_VERSION = "v1"
+DEFAULT_NAMESPACE = "default"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one deployment namespace."""
+
+    namespace: str = DEFAULT_NAMESPACE
+
+    def __post_init__(self) -> None:
+        if not self.namespace or any(c in self.namespace for c in "/*$?#"):
+            raise ValueError(f"namespace {self.namespace!r} must be one non-empty chunk without /*$?#")
+
+    @property
+    def prefix(self) -> str:
+        return f"{self.namespace}/tokensteer/{API_VERSION}"
+
+    # intent
+    def intent_raw(self, source: str = "*") -> str:
+        """RawIntentSample from plugin `source` (pub/sub)."""
+        return f"{self.prefix}/intent/raw/{source}"
+
+    @property
+    def intent_direction(self) -> str:
+        """DirectionIntent from the intent service (pub/sub)."""
+        return f"{self.prefix}/intent/direction"
+
+    # kinematics
+    @property
+    def steering_tokens(self) -> str:
+        """SteeringTokens from the kinematics service (pub/sub)."""
+        return f"{self.prefix}/kinematics/steering"
+
+    # policy
+    @property
+    def policy_spec(self) -> str:
+        """PolicySpec (queryable; also published when it changes)."""
+        return f"{self.prefix}/policy/spec"
+
+    @property
+    def policy_infer(self) -> str:
+        """Observation -> ActionChunk (queryable)."""
+        return f"{self.prefix}/policy/infer"
+
+    @property
+    def policy_trace(self) -> str:
+        """DecodeTrace of every decode (pub/sub)."""
+        return f"{self.prefix}/policy/trace"
+
+    @property
+    def policy_control(self) -> str:
+        """SteeringControl for the policy (pub/sub)."""
+        return f"{self.prefix}/policy/control"
+
+    # sim
+    @property
+    def sim_episode(self) -> str:
+        """EpisodeCommand -> EpisodeEvent (queryable)."""
+        return f"{self.prefix}/sim/episode"
+
+    @property
+    def sim_events(self) -> str:
+        """EpisodeEvent stream (pub/sub)."""
+        return f"{self.prefix}/sim/events"
+
+    @property
+    def robot_state(self) -> str:
+        """RobotState at control rate (pub/sub)."""
+        return f"{self.prefix}/sim/state"
+
+    # every service
+    def alive(self, service: str = "*", instance: str = "*") -> str:
+        """Liveliness token of a running service."""
+        return f"{self.prefix}/alive/{service}/{instance}"
+
+    def health(self, service: str = "*", instance: str = "*") -> str:
+        """ServiceHealth heartbeat (pub/sub)."""
+        return f"{self.prefix}/health/{service}/{instance}"

@@ -1,0 +1,1 @@
+"""tokensteer: launcher and command line."""
