@@ -1,0 +1,340 @@
+"""The service runtime: a Zenoh session, a liveliness token, a heartbeat and one service thread.
+
+Zenoh callbacks only enqueue raw payloads (latest-wins ring for streams, FIFO for events and
+queries); everything else — decoding, validation, handlers, replies — runs in the service thread,
+so service code needs no locks and a slow handler can never block Zenoh.
+"""
+
+from __future__ import annotations
+
+import collections
+import signal
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, ClassVar, Generic, TypeVar
+
+import zenoh
+
+from . import codec
+from .errors import DecodeError, TokensteerError
+from .keys import Keys
+from .logs import get_logger
+from .messages import Message, ServiceHealth
+from .settings import ServiceSettings
+
+M = TypeVar("M", bound=Message)
+
+FIFO_DEPTH = 256
+"""Most queued events or queries per key; beyond that the oldest are dropped and counted."""
+
+
+class QueryError(TokensteerError):
+    """A query got no usable answer: an error reply, a timeout, or nobody serving the key."""
+
+
+class Counters:
+    """Thread-safe monotonic counters, reported in every heartbeat."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._values: collections.Counter[str] = collections.Counter()
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._values[name] += n
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._values)
+
+
+class Inbox(Generic[M]):
+    """Payloads received on one key, decoded on the service thread when read."""
+
+    def __init__(self, key: str, model: type[M], fifo: bool, on_reject: Callable[[str, DecodeError], None], wake: threading.Event) -> None:
+        self.key = key
+        self.model = model
+        self._raw: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=FIFO_DEPTH if fifo else 1)
+        self._on_reject = on_reject
+        self._wake = wake
+        self._latest: M | None = None
+        self._latest_at: float | None = None
+        self.dropped = 0
+
+    def push(self, payload: bytes) -> None:
+        """Zenoh callback side: enqueue only."""
+        if len(self._raw) == self._raw.maxlen and self._raw.maxlen != 1:
+            self.dropped += 1
+        self._raw.append((time.monotonic(), payload))
+        self._wake.set()
+
+    def drain(self) -> list[M]:
+        """Decode everything queued; malformed payloads are rejected and skipped."""
+        out: list[M] = []
+        while self._raw:
+            try:
+                received, payload = self._raw.popleft()
+            except IndexError:
+                break
+            try:
+                msg = codec.decode(payload, self.model)
+            except DecodeError as exc:
+                self._on_reject(self.key, exc)
+                continue
+            self._latest, self._latest_at = msg, received
+            out.append(msg)
+        return out
+
+    def latest(self) -> M | None:
+        """The newest valid message received so far (or None)."""
+        self.drain()
+        return self._latest
+
+    def age(self) -> float:
+        """Seconds since the newest valid message arrived (infinity if none)."""
+        self.drain()
+        return float("inf") if self._latest_at is None else time.monotonic() - self._latest_at
+
+
+class Service:
+    """Base class of every tokensteer service. See docs/runtime-api.md."""
+
+    name: ClassVar[str] = "service"
+    tick_hz: ClassVar[float] = 0.0
+    """If > 0, `tick(now)` runs at this rate on the service thread."""
+
+    def __init__(self, settings: ServiceSettings) -> None:
+        self.settings = settings
+        self.keys: Keys = settings.keys
+        self.instance = settings.instance
+        self.log = get_logger(self.name, self.instance, settings.log_level)
+        self.counters = Counters()
+        self.session: zenoh.Session | None = None
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._inboxes: list[tuple[Inbox[Any], Callable[[Any], None] | None]] = []
+        self._queries: collections.deque[zenoh.Query] = collections.deque(maxlen=FIFO_DEPTH)
+        self._servers: dict[str, tuple[type[Message] | None, Callable[..., Message]]] = {}
+        self._declared: list[Any] = []
+        self._seq = 0
+        self._started = time.monotonic()
+        self._health_state = "starting"
+        self._health_detail = ""
+        self._thread: threading.Thread | None = None
+
+    # ----- for subclasses -------------------------------------------------------------------
+    def setup(self) -> None:
+        """Declare subscriptions, queryables and publishers. The session is open."""
+
+    def tick(self, now: float) -> None:
+        """Periodic work at `tick_hz` (wall-clock seconds in `now`)."""
+
+    def teardown(self) -> None:
+        """Release the service's own resources; called once before the session closes."""
+
+    def subscribe(self, key: str, model: type[M], handler: Callable[[M], None] | None = None, *, fifo: bool = False) -> Inbox[M]:
+        """Receive `model` messages on `key`; `handler` (if any) runs on the service thread."""
+        inbox: Inbox[M] = Inbox(key, model, fifo, self._reject, self._wake)
+        self._inboxes.append((inbox, handler))
+        self._declared.append(self._session().declare_subscriber(key, lambda s: inbox.push(s.payload.to_bytes())))
+        return inbox
+
+    def serve(self, key: str, request_model: type[Message] | None, handler: Callable[..., Message]) -> None:
+        """Answer queries on `key`: `handler(request)` (or `handler()` when request_model is None)."""
+        self._servers[key] = (request_model, handler)
+        self._declared.append(self._session().declare_queryable(key, self._enqueue_query))
+
+    def publish(self, key: str, message: Message) -> None:
+        """Encode and put a message."""
+        self._session().put(key, codec.encode(message))
+        self.counters.add("out")
+
+    def message(self, model: type[M], **fields: Any) -> M:
+        """Build a message stamped now, with this service as sender and the next seq number."""
+        self._seq += 1
+        return model.now(f"{self.name}.{self.instance}"[:64], self._seq, **fields)
+
+    def query(self, key: str, request: Message | None, reply_model: type[M], timeout_s: float = 1.0) -> M:
+        """Ask the queryable on `key`; return its first valid reply or raise QueryError/DecodeError."""
+        payload = None if request is None else codec.encode(request)
+        replies = self._session().get(key, payload=payload, timeout=timeout_s)
+        errors: list[str] = []
+        for reply in replies:
+            if reply.ok is not None:
+                return codec.decode(reply.ok.payload.to_bytes(), reply_model)
+            errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+        raise QueryError(f"no answer on {key} within {timeout_s}s" + (f": {'; '.join(errors)}" if errors else ""))
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.counters.add(name, n)
+
+    def set_health(self, state: str, detail: str = "") -> None:
+        self._health_state, self._health_detail = state, detail
+
+    # ----- lifecycle ------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the Zenoh session, declare the liveliness token and call `setup()`."""
+        self.session = zenoh.open(self.settings.zenoh.to_config())
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance)))
+        self.setup()
+        self._health_state = "ok"
+        self.log.info("started", extra={"listen": self.listen_locators(), "namespace": self.keys.namespace})
+
+    def run(self) -> int:
+        """Run in the foreground until SIGTERM/SIGINT or `close()`. Returns the exit code."""
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, lambda *_: self.stop())
+        try:
+            self.open()
+            self._loop()
+        finally:
+            self.close()
+        return 0
+
+    def stop(self) -> None:
+        """Ask the service loop to end (safe from any thread or a signal handler)."""
+        self._stop.set()
+        self._wake.set()
+
+    def close(self) -> None:
+        """Stop the loop, undeclare everything and close the session. Idempotent."""
+        self.stop()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=10)
+        if self.session is None:
+            return
+        self._health_state = "stopping"
+        try:
+            self.teardown()
+        finally:
+            for entity in reversed(self._declared):
+                try:
+                    entity.undeclare()
+                except Exception:  # already gone with a closing session
+                    pass
+            self._declared.clear()
+            session, self.session = self.session, None
+            session.close()
+            self.log.info("stopped", extra={"counters": self.counters.snapshot()})
+
+    def __enter__(self) -> "Service":
+        self.open()
+        self._thread = threading.Thread(target=self._loop, name=f"{self.name}-loop", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def listen_locators(self) -> list[str]:
+        """Where this session listens (read back from the admin space; port 0 resolved)."""
+        session = self._session()
+        for reply in session.get(f"@/{session.zid()}/{self.settings.zenoh.mode}", timeout=1.0):
+            if reply.ok is not None:
+                import json
+
+                return list(json.loads(reply.ok.payload.to_string()).get("locators", []))
+        return []
+
+    # ----- internals ------------------------------------------------------------------------
+    def _session(self) -> zenoh.Session:
+        if self.session is None:
+            raise RuntimeError(f"{self.name}: the session is not open")
+        return self.session
+
+    def _reject(self, key: str, exc: DecodeError) -> None:
+        self.counters.add("rejected")
+        self.log.warning("rejected", extra={"key": key, "reason": str(exc)[:300]})
+
+    def _enqueue_query(self, query: zenoh.Query) -> None:
+        self._queries.append(query)
+        self._wake.set()
+
+    def _loop(self) -> None:
+        period = 1.0 / self.tick_hz if self.tick_hz > 0 else None
+        next_tick = time.monotonic()
+        next_beat = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if next_beat <= now:
+                self._heartbeat()
+                next_beat = now + self.settings.heartbeat_s
+            if period is not None and next_tick <= now:
+                self._guard("tick", self.tick, time.time())
+                next_tick = max(next_tick + period, time.monotonic())
+            self._dispatch()
+            deadline = min(next_beat, next_tick) if period is not None else next_beat
+            timeout = max(0.0, deadline - time.monotonic())
+            if self._wake.wait(timeout):
+                self._wake.clear()
+
+    def _dispatch(self) -> None:
+        while self._queries:
+            self._answer(self._queries.popleft())
+        for inbox, handler in self._inboxes:
+            if handler is None:
+                continue
+            for msg in inbox.drain():
+                self.counters.add("in")
+                self._guard(inbox.key, handler, msg)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        server = next(((m, h) for k, (m, h) in self._servers.items() if zenoh.KeyExpr(k).intersects(query.key_expr)), None)
+        try:
+            if server is None:
+                raise QueryError(f"nothing serves {key}")
+            request_model, handler = server
+            if request_model is None:
+                reply = handler()
+            else:
+                if query.payload is None:
+                    raise DecodeError(f"query on {key} needs a {request_model.TYPE} payload")
+                request = codec.decode(query.payload.to_bytes(), request_model)
+                self.counters.add("in")
+                reply = handler(request)
+            query.reply(query.key_expr, codec.encode(reply))
+            self.counters.add("replies")
+        except DecodeError as exc:
+            self._reject(key, exc)
+            query.reply_err(f"rejected: {exc}")
+        except TokensteerError as exc:
+            self.counters.add("refused")
+            self.log.warning("refused", extra={"key": key, "reason": str(exc)[:300]})
+            query.reply_err(f"{type(exc).__name__}: {exc}")
+        except Exception as exc:
+            self.counters.add("errors")
+            self.log.exception("handler failed", extra={"key": key})
+            query.reply_err(f"internal error: {type(exc).__name__}")
+        finally:
+            query.drop()
+
+    def _guard(self, what: str, fn: Callable[..., Any], *args: Any) -> None:
+        """Run a handler; a typed rejection is counted, a bug is logged, neither stops the service."""
+        try:
+            fn(*args)
+        except TokensteerError as exc:
+            self.counters.add("refused")
+            self.log.warning("refused", extra={"where": what, "error": type(exc).__name__, "reason": str(exc)[:300]})
+        except Exception:
+            self.counters.add("errors")
+            self.log.exception("handler failed", extra={"where": what})
+
+    def _heartbeat(self) -> None:
+        counters = self.counters.snapshot()
+        counters["dropped"] = sum(inbox.dropped for inbox, _ in self._inboxes)
+        health = self.message(
+            ServiceHealth,
+            service=self.name,
+            instance=self.instance,
+            state=self._health_state,
+            uptime_s=time.monotonic() - self._started,
+            counters=counters,
+            detail=self._health_detail[:512],
+        )
+        try:
+            self._session().put(self.keys.health(self.name, self.instance), codec.encode(health))
+        except Exception:
+            self.log.exception("heartbeat failed")
