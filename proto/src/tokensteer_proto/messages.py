@@ -317,6 +317,8 @@ class ServiceHealth(Message):
         default_factory=dict, max_length=128
     )
     listen: list[Annotated[str, StringConstraints(max_length=256)]] = Field(default_factory=list, max_length=16)
+    keys: list[Annotated[str, StringConstraints(max_length=256)]] = Field(default_factory=list, max_length=64)
+    """Key expressions the service subscribes to or serves (where malformed input is rejected)."""
     detail: Text = ""
 
 

@@ -122,6 +122,7 @@ class Service:
         self._health_state = "starting"
         self._health_detail = ""
         self._thread: threading.Thread | None = None
+        self._listen: list[str] = []
 
     # ----- for subclasses -------------------------------------------------------------------
     def setup(self) -> None:
@@ -179,7 +180,8 @@ class Service:
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance)))
         self.setup()
         self._health_state = "ok"
-        self.log.info("started", extra={"listen": self.listen_locators(), "namespace": self.keys.namespace})
+        self._listen = self.listen_locators() if self.settings.zenoh.listen else []
+        self.log.info("started", extra={"listen": self._listen, "namespace": self.keys.namespace})
 
     def run(self) -> int:
         """Run in the foreground until SIGTERM/SIGINT or `close()`. Returns the exit code."""
@@ -332,6 +334,8 @@ class Service:
             state=self._health_state,
             uptime_s=time.monotonic() - self._started,
             counters=counters,
+            listen=self._listen,
+            keys=[inbox.key for inbox, _ in self._inboxes] + list(self._servers),
             detail=self._health_detail[:512],
         )
         try:

@@ -1,0 +1,95 @@
+"""Helpers for tests and examples: one valid message of every type, isolated Zenoh settings.
+
+Tests bind loopback only and get a fresh namespace each, so concurrent runs never hear each other.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+import uuid
+
+import numpy as np
+
+from .messages import (
+    ActionChunk,
+    DecodeTrace,
+    DirectionIntent,
+    EpisodeCommand,
+    EpisodeEvent,
+    Message,
+    NormStats,
+    Observation,
+    PolicySpec,
+    RawIntentSample,
+    RobotState,
+    ServiceHealth,
+    SteeringControl,
+    SteeringTokens,
+)
+from .settings import ServiceSettings, ZenohSettings
+
+
+def unique_namespace(prefix: str = "test") -> str:
+    """A namespace no other run uses."""
+    return f"{prefix}-{uuid.uuid4().hex[:10]}"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def peer_settings(namespace: str, instance: str, *, listen: bool = True, connect: list[str] | None = None) -> ServiceSettings:
+    """Settings for a loopback peer in `namespace` (listening on a free port if `listen`)."""
+    return ServiceSettings(
+        namespace=namespace,
+        instance=instance,
+        zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"] if listen else [], connect=connect or []),
+    )
+
+
+def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
+    """One valid, non-trivial instance of every message type."""
+    rng = np.random.default_rng(seed)
+    now = time.time()
+    head = lambda i: {"stamp": now, "seq": i, "sender": sender}  # noqa: E731
+    img = lambda: rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)  # noqa: E731
+    chunk = rng.uniform(-1, 1, (10, 8))
+    return [
+        RawIntentSample(**head(1), source="replay", kind="continuous", velocity=rng.normal(size=2), frame="screen", source_stamp=now),
+        RawIntentSample(**head(2), source="keyboard", kind="discrete", direction="left", confidence=0.9, source_stamp=now),
+        DirectionIntent(**head(3), active=True, source="keyboard", direction="up", vector=np.array([0.0, 0.0, 1.0]), magnitude=0.5, confidence=1.0),
+        DirectionIntent(**head(4), active=False, source="keyboard"),
+        SteeringTokens(
+            **head(5), ids=np.array([300, 12, 999], dtype=np.int64), chunk=chunk, direction="left",
+            vector=np.array([0.0, 1.0, 0.0]), magnitude=1.0, speed_scale=0.8, q=rng.normal(size=7),
+            horizon=10, spec_version="spec-1", episode_id="ep-1", expires=now + 0.5,
+        ),
+        RobotState(
+            **head(6), episode_id="ep-1", step=3, joint_position=rng.normal(size=7), joint_velocity=rng.normal(size=7),
+            gripper_position=0.5, ee_position=rng.normal(size=3), ee_quat=np.array([1.0, 0, 0, 0]), progress=0.25,
+        ),
+        Observation(
+            **head(7), episode_id="ep-1", step=3, exterior_image=img(), wrist_image=img(),
+            joint_position=rng.normal(size=7), gripper_position=1.0, instruction="pick up the block and place it in the bowl",
+        ),
+        ActionChunk(**head(8), episode_id="ep-1", step=3, valid=True, actions=chunk, steered=True, window_start=0, window_width=2, direction="left", spec_version="spec-1", decode_ms=41.5),
+        ActionChunk(**head(9), episode_id="ep-1", step=11, valid=False, reason="decoded 72 of 80 coefficients", spec_version="spec-1"),
+        PolicySpec(
+            **head(10), spec_version="spec-1", horizon=10, action_dim=8, normalization="quantile",
+            stats=NormStats(q01=-np.ones(8), q99=np.ones(8)), tokenizer_files={"processor_config.json": b"{}", "tokenizer.json": b"{}"},
+            prompt_format="Task: {prompt}, State: {state};\n",
+        ),
+        DecodeTrace(
+            **head(11), episode_id="ep-1", step=3, ids=np.array([5, 6, 7], dtype=np.int64), forced=np.array([True, True, False]),
+            entropy_action=np.array([0.0, 0.0, 1.2]), entropy_full=np.array([0.0, 0.0, 1.5]), masked_mass=np.array([0.0, 0.0, 0.01]),
+            window_start=0, window_width=2, valid=True, spec_version="spec-1", prefill_ms=10.0, per_token_ms=1.0, total_ms=20.0,
+        ),
+        SteeringControl(**head(12), enabled=True, window_start=1, window_width=4),
+        EpisodeCommand(**head(13), action="start", task="block_bowl", seed=7, instruction="pick up the block and place it in the bowl"),
+        EpisodeEvent(**head(14), episode_id="ep-1", kind="success", task="block_bowl", seed=7, step=120, detail={"picked": "left", "path_efficiency": 0.71}),
+        ServiceHealth(**head(15), service="sim", instance="sim-0", state="ok", uptime_s=3.5, counters={"in": 4, "rejected": 1}, listen=["tcp/127.0.0.1:7447"], keys=["a/b"]),
+    ]
