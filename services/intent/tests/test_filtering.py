@@ -1,0 +1,122 @@
+"""Filter and gate logic with a fake clock."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tokensteer_intent.filtering import DirectionGate, FilterSettings
+from tokensteer_intent.pipeline import IntentPipeline, OutputSettings
+from tokensteer_proto.messages import RawIntentSample
+
+
+def raw(kind="continuous", t=0.0, source="src", **f) -> RawIntentSample:
+    if "velocity" in f:
+        f["velocity"] = np.asarray(f["velocity"], dtype=np.float64)
+    return RawIntentSample(stamp=t, seq=1, sender="test", source=source, kind=kind, source_stamp=t, **f)
+
+
+def feed_const(gate: DirectionGate, v, t0: float, t1: float, dt: float = 0.02, **f):
+    states = []
+    t = t0
+    while t < t1 - 1e-12:
+        states.append((t, gate.feed(raw(t=t, velocity=v, **f), t)))
+        t += dt
+    return states
+
+
+def test_settings_reject_inverted_hysteresis():
+    with pytest.raises(ValueError):
+        FilterSettings(on_confidence=0.3, off_confidence=0.4)
+
+
+def test_dwell_then_activate_then_hold():
+    gate = DirectionGate(FilterSettings(dwell_s=0.2))
+    states = feed_const(gate, [0.0, 1.0, 0.0], 0.0, 0.5)
+    first = next(t for t, s in states if s.active)
+    assert 0.2 - 1e-9 <= first <= 0.26
+    assert states[-1][1].direction == "left" and states[-1][1].vector == (0.0, 1.0, 0.0)
+    assert states[-1][1].magnitude == 0.5
+
+
+def test_rest_noise_never_activates():
+    rng = np.random.default_rng(0)
+    gate = DirectionGate(FilterSettings())
+    t = 0.0
+    for _ in range(3000):  # 60 s at 50 Hz of zero-mean noise
+        assert not gate.feed(raw(t=t, velocity=rng.normal(0.0, 0.08, 3)), t).active
+        t += 0.02
+
+
+def test_hysteresis_keeps_a_weakening_direction():
+    gate = DirectionGate(FilterSettings(dwell_s=0.0, full_speed=1.0))
+    feed_const(gate, [1.0, 0.0, 0.0], 0.0, 0.3)
+    assert gate.state.active and gate.state.direction == "forward"
+    # between off (0.3) and on (0.5): stays active
+    states = feed_const(gate, [0.4, 0.0, 0.0], 0.3, 1.0)
+    assert all(s.active for _, s in states)
+    states = feed_const(gate, [0.1, 0.0, 0.0], 1.0, 1.6)
+    assert not states[-1][1].active and any(s.reason == "low-confidence" for _, s in states)
+
+
+def test_switch_needs_margin_and_dwell():
+    gate = DirectionGate(FilterSettings(dwell_s=0.1, switch_margin=0.2))
+    feed_const(gate, [1.0, 0.0, 0.0], 0.0, 0.5)
+    # a diagonal that barely favours left: no switch (anti-flicker)
+    states = feed_const(gate, [0.68, 0.73, 0.0], 0.5, 1.5)
+    assert all(s.direction == "forward" for _, s in states)
+    states = feed_const(gate, [0.0, 1.0, 0.0], 1.5, 2.0)
+    assert states[-1][1].direction == "left"
+    assert any(s.reason == "switched" for _, s in states)
+
+
+def test_discrete_acts_at_once_and_release_and_timeout():
+    gate = DirectionGate(FilterSettings(timeout_s=0.5))
+    assert gate.feed(raw("discrete", 1.0, direction="up"), 1.0).direction == "up"
+    assert gate.feed(raw("discrete", 1.1, direction="down"), 1.1).direction == "down"
+    assert not gate.feed(raw("release", 1.2), 1.2).active
+    gate.feed(raw("discrete", 2.0, direction="back"), 2.0)
+    assert gate.check(2.4).active
+    state = gate.check(2.51)
+    assert not state.active and state.reason == "timeout"
+
+
+def test_low_confidence_discrete_is_ignored():
+    gate = DirectionGate(FilterSettings())
+    assert not gate.feed(raw("discrete", 0.0, direction="up", confidence=0.4), 0.0).active
+
+
+def test_screen_frame_and_vector_output():
+    gate = DirectionGate(FilterSettings(output="vector", dwell_s=0.0))
+    states = feed_const(gate, [math.sqrt(0.5), math.sqrt(0.5)], 0.0, 0.3, frame="screen")
+    s = states[-1][1]
+    assert s.active and s.direction is None
+    # screen x right -> base -y; screen y up -> base +x (forward)
+    np.testing.assert_allclose(s.vector, [math.sqrt(0.5), -math.sqrt(0.5), 0.0], atol=1e-6)
+
+
+def test_ms_units_keep_speed():
+    gate = DirectionGate(FilterSettings(dwell_s=0.0))
+    s = feed_const(gate, [0.0, 0.0, 0.8], 0.0, 0.5, units="m/s")[-1][1]
+    assert s.direction == "up" and s.magnitude == pytest.approx(0.8, abs=0.02)
+
+
+def test_pipeline_rate_release_and_ownership():
+    pipe = IntentPipeline(FilterSettings(timeout_s=0.5), OutputSettings(rate_hz=10, idle_rate_hz=1))
+    d = pipe.poll(0.0)
+    assert d is not None and not d.state.active  # an explicit "no steering" at start
+    assert pipe.poll(0.5) is None
+    d = pipe.feed(raw("discrete", 1.0, source="kb", direction="left"), 1.0)
+    assert d.changed and d.state.direction == "left" and d.source == "kb"
+    assert pipe.poll(1.05) is None
+    assert pipe.poll(1.1).state.direction == "left"  # steady 10 Hz
+    # another source cannot take over while kb is active
+    assert pipe.feed(raw("discrete", 1.12, source="bci", direction="up"), 1.12) is None
+    d = pipe.feed(raw("release", 1.15, source="kb"), 1.15)
+    assert d.changed and d.source == "bci" and d.state.direction == "up"
+    d = pipe.poll(1.7)  # bci timed out (last at 1.12)
+    assert d.changed and not d.state.active
+    assert pipe.poll(2.0) is None
+    assert pipe.poll(2.71) is not None  # idle re-send at 1 Hz
