@@ -1,0 +1,69 @@
+"""Convert the Panda's Collada visual meshes to OBJ once, into a cache directory.
+
+MuJoCo cannot read DAE. Each link's DAE holds several coloured parts; we bake their transforms
+and merge the parts of one colour into one OBJ, so a link becomes a few coloured mesh geoms. The
+cache lives in `$TOKENSTEER_CACHE` (default `~/.cache/tokensteer`) and is never committed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from tokensteer_proto.robot import PandaDescription
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class VisualPart:
+    """One coloured part of a link's visual mesh."""
+
+    path: Path
+    rgba: tuple[float, float, float, float]
+
+
+def cache_dir() -> Path:
+    """Where converted meshes are kept."""
+    return Path(os.environ.get("TOKENSTEER_CACHE", Path.home() / ".cache" / "tokensteer"))
+
+
+def visual_parts(desc: PandaDescription, link: str, root: Path | None = None) -> list[VisualPart]:
+    """The coloured OBJ parts of `link` (e.g. "link3"), converting its DAE on first use."""
+    out = (root or cache_dir()) / f"panda_visual_v{CACHE_VERSION}" / link
+    manifest = out / "parts.json"
+    if not manifest.is_file():
+        _convert(desc.mesh(link, "visual"), out)
+    parts = json.loads(manifest.read_text())
+    return [VisualPart(out / p["file"], tuple(p["rgba"])) for p in parts]
+
+
+def _convert(dae: Path, out: Path) -> None:
+    import numpy as np
+    import trimesh
+
+    scene = trimesh.load(dae, force="scene")
+    by_colour: dict[tuple[int, ...], list] = {}
+    for mesh in scene.dump():
+        colour = getattr(mesh.visual.material, "main_color", None) if hasattr(mesh.visual, "material") else None
+        key = tuple(int(c) for c in (colour if colour is not None else (200, 200, 200, 255)))
+        by_colour.setdefault(key, []).append(mesh)
+    tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+    tmp.mkdir(parents=True, exist_ok=True)
+    parts = []
+    for i, (colour, meshes) in enumerate(sorted(by_colour.items())):
+        merged = trimesh.util.concatenate(meshes)
+        if len(merged.faces) == 0:
+            continue
+        name = f"part{i}.obj"
+        (tmp / name).write_text(trimesh.exchange.obj.export_obj(merged, include_texture=False, include_color=False))
+        parts.append({"file": name, "rgba": [float(c) / 255.0 for c in np.asarray(colour)[:4]]})
+    (tmp / "parts.json").write_text(json.dumps(parts))
+    try:
+        tmp.rename(out)  # atomic: a concurrent converter either wins or finds the finished dir
+    except OSError:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
