@@ -93,3 +93,49 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
         EpisodeEvent(**head(14), episode_id="ep-1", kind="success", task="block_bowl", seed=7, step=120, detail={"picked": "left", "path_efficiency": 0.71}),
         ServiceHealth(**head(15), service="sim", instance="sim-0", state="ok", uptime_s=3.5, counters={"in": 4, "rejected": 1}, listen=["tcp/127.0.0.1:7447"], keys=["a/b"]),
     ]
+
+
+def service_env(router: list[str], namespace: str, instance: str, **extra: str) -> dict[str, str]:
+    """Environment that makes a service process join `router` (client mode) in `namespace`."""
+    import json
+    import os
+
+    return {
+        **os.environ,
+        "TOKENSTEER_NAMESPACE": namespace,
+        "TOKENSTEER_INSTANCE": instance,
+        "TOKENSTEER_ZENOH__MODE": "client",
+        "TOKENSTEER_ZENOH__CONNECT": json.dumps(router),
+        "PYTHONUNBUFFERED": "1",
+        "OMP_NUM_THREADS": "1",
+        **extra,
+    }
+
+
+def wait_alive(session, key: str, timeout_s: float = 30.0) -> None:
+    """Block until a liveliness token matching `key` exists on `session`."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
+            return
+        time.sleep(0.05)
+    raise TimeoutError(f"no liveliness on {key} after {timeout_s} s")
+
+
+class RouterProcess:
+    """A private Zenoh router process (`python -m tokensteer.router`) on 127.0.0.1:<free port>.
+
+    `with RouterProcess() as endpoints:` yields the endpoints clients connect to.
+    """
+
+    def __enter__(self) -> list[str]:
+        import json
+        import subprocess
+        import sys
+
+        self._proc = subprocess.Popen([sys.executable, "-m", "tokensteer.router", "tcp/127.0.0.1:0"], stdout=subprocess.PIPE, text=True)
+        return json.loads(self._proc.stdout.readline())["listen"]
+
+    def __exit__(self, *exc: object) -> None:
+        self._proc.terminate()
+        self._proc.wait(timeout=10)

@@ -1,0 +1,220 @@
+"""`tokensteer up`: every service as its own OS process around a private loopback router.
+
+The launcher starts a Python Zenoh router on 127.0.0.1 (port chosen by the OS unless given),
+starts each service from its compose definition as a Zenoh client of that router in a fresh
+namespace, waits for each liveliness token, then supervises: a process that exits or loses its
+liveliness is reported. Stopping (Ctrl-C, SIGTERM, `tokensteer down`) terminates every child and
+reports exit codes. Children also get SIGTERM from the kernel if the launcher itself dies.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from tokensteer_proto.keys import Keys
+from tokensteer_proto.settings import ZenohSettings
+
+from .definitions import ServiceDefinition
+
+_PR_SET_PDEATHSIG = 1
+
+
+class LaunchError(RuntimeError):
+    """A service did not come up: it exited, or its liveliness did not appear in time."""
+
+
+def state_dir() -> Path:
+    """Where `up` writes its state file and service logs (`TOKENSTEER_STATE_DIR` overrides)."""
+    default = Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "tokensteer"
+    return Path(os.environ.get("TOKENSTEER_STATE_DIR", default))
+
+
+@dataclass
+class RunState:
+    """What `down` and `status` need to find a running deployment."""
+
+    namespace: str
+    router: list[str]
+    launcher_pid: int
+    pids: dict[str, int] = field(default_factory=dict)
+    log_dir: str = ""
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(asdict(self), indent=2))
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> "RunState":
+        return cls(**json.loads(path.read_text()))
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the launcher dies, so nothing is orphaned."""
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _describe_exit(code: int | None) -> str:
+    if code is None:
+        return "running"
+    if code < 0:
+        return f"killed by {signal.Signals(-code).name}"
+    return f"exited with code {code}"
+
+
+def client_settings(router: list[str]) -> ZenohSettings:
+    return ZenohSettings(mode="client", connect=router)
+
+
+class Launcher:
+    """Starts, watches and stops one local deployment."""
+
+    def __init__(
+        self,
+        definitions: list[ServiceDefinition],
+        *,
+        namespace: str,
+        router_listen: str = "tcp/127.0.0.1:0",
+        startup_timeout_s: float = 30.0,
+        report: Callable[[str], None] = print,
+    ) -> None:
+        self.definitions = definitions
+        self.keys = Keys(namespace)
+        self.router_listen = router_listen
+        self.startup_timeout_s = startup_timeout_s
+        self.report = report
+        self.log_dir = state_dir() / "runs" / namespace
+        self.router_endpoints: list[str] = []
+        self._router: subprocess.Popen[str] | None = None
+        self._procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._exited: set[str] = set()
+        self._session: zenoh.Session | None = None
+        self._alive_events: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self._liveliness: object | None = None
+        self.alive: set[str] = set()
+
+    # ----- start ----------------------------------------------------------------------------
+    def start(self) -> RunState:
+        """Start router and services; return once every service is alive. Raises LaunchError."""
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._start_router()
+        self._session = zenoh.open(client_settings(self.router_endpoints).to_config())
+        self._liveliness = self._session.liveliness().declare_subscriber(
+            self.keys.alive(), lambda s: self._alive_events.put((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)), history=True
+        )
+        started = time.monotonic()
+        for definition in self.definitions:
+            self._start_service(definition)
+        self._wait_alive(started)
+        self.report(f"all {len(self.definitions)} services alive in {time.monotonic() - started:.1f} s "
+                    f"(namespace {self.keys.namespace}, router {', '.join(self.router_endpoints)}, logs {self.log_dir})")
+        return RunState(self.keys.namespace, self.router_endpoints, os.getpid(), {n: p.pid for n, p in self._procs.items()}, str(self.log_dir))
+
+    def _start_router(self) -> None:
+        log = open(self.log_dir / "router.log", "w")
+        self._router = subprocess.Popen(
+            [sys.executable, "-m", "tokensteer.router", self.router_listen],
+            stdout=subprocess.PIPE, stderr=log, text=True, preexec_fn=_die_with_parent, start_new_session=True,
+        )
+        line = self._router.stdout.readline() if self._router.stdout else ""
+        try:
+            self.router_endpoints = json.loads(line)["listen"]
+        except (ValueError, KeyError) as exc:
+            raise LaunchError(f"router did not start ({_describe_exit(self._router.poll())}); see {self.log_dir / 'router.log'}") from exc
+        self.report(f"router listening on {', '.join(self.router_endpoints)}")
+
+    def _environment(self, definition: ServiceDefinition) -> dict[str, str]:
+        env = {**os.environ, **definition.environment}
+        env.update({
+            "TOKENSTEER_NAMESPACE": self.keys.namespace,
+            "TOKENSTEER_INSTANCE": definition.name,
+            "TOKENSTEER_ZENOH__MODE": "client",
+            "TOKENSTEER_ZENOH__CONNECT": json.dumps(self.router_endpoints),
+            "PYTHONUNBUFFERED": "1",
+        })
+        return env
+
+    def _start_service(self, definition: ServiceDefinition) -> None:
+        command = [sys.executable if part == "python" else part for part in definition.command]
+        log = open(self.log_dir / f"{definition.name}.log", "wb")
+        self._procs[definition.name] = subprocess.Popen(
+            command, env=self._environment(definition), stdout=log, stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent, start_new_session=True,
+        )
+        self.report(f"{definition.name}: started pid {self._procs[definition.name].pid}: {' '.join(definition.command)}")
+
+    def _wait_alive(self, started: float) -> None:
+        wanted = {d.name for d in self.definitions}
+        while not wanted <= self.alive:
+            self._drain_alive()
+            for name, proc in self._procs.items():
+                if proc.poll() is not None:
+                    raise LaunchError(f"{name} {_describe_exit(proc.returncode)} before it was alive; see {self.log_dir / (name + '.log')}")
+            if time.monotonic() - started > self.startup_timeout_s:
+                raise LaunchError(f"not alive after {self.startup_timeout_s:.0f} s: {sorted(wanted - self.alive)}")
+            time.sleep(0.05)
+
+    def _drain_alive(self) -> list[tuple[str, bool]]:
+        changes = []
+        while True:
+            try:
+                key, up = self._alive_events.get_nowait()
+            except queue.Empty:
+                return changes
+            service = key.split("/")[-2]
+            (self.alive.add if up else self.alive.discard)(service)
+            changes.append((service, up))
+
+    # ----- supervise ------------------------------------------------------------------------
+    def supervise(self, stop: threading.Event) -> None:
+        """Report liveliness changes and exits until `stop` is set."""
+        while not stop.wait(0.1):
+            for service, up in self._drain_alive():
+                self.report(f"{service}: liveliness {'regained' if up else 'lost'}")
+            for name, proc in self._procs.items():
+                if name not in self._exited and proc.poll() is not None:
+                    self._exited.add(name)
+                    self.report(f"{name}: {_describe_exit(proc.returncode)}")
+
+    # ----- stop -----------------------------------------------------------------------------
+    def stop(self, grace_s: float = 10.0) -> dict[str, int | None]:
+        """Terminate every service (then the router); return their exit codes."""
+        for proc in self._procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        codes: dict[str, int | None] = {}
+        for name, proc in self._procs.items():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.report(f"{name}: did not stop in {grace_s:.0f} s, killing")
+                proc.kill()
+                proc.wait()
+            codes[name] = proc.returncode
+            self.report(f"{name}: {_describe_exit(proc.returncode)}")
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        if self._router is not None and self._router.poll() is None:
+            self._router.terminate()
+            try:
+                self._router.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                self._router.kill()
+                self._router.wait()
+        return codes

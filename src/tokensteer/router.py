@@ -1,0 +1,36 @@
+"""A Zenoh router run from Python, for local deployments (compose uses the `eclipse/zenoh` image).
+
+`zenohd` is not on PyPI; zenoh-python opens a full router session, which is all a single machine
+needs. The first line on stdout is `{"listen": [...]}` with the locators actually bound.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+
+import zenoh
+
+from tokensteer_proto.settings import ZenohSettings
+
+
+def run_router(listen: list[str], lease_ms: int = 10_000) -> int:
+    """Route until SIGTERM/SIGINT. Multicast scouting stays off."""
+    settings = ZenohSettings(mode="router", listen=listen, lease_ms=lease_ms)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(settings.to_config()) as session:
+        locators: list[str] = []
+        for reply in session.get(f"@/{session.zid()}/router", timeout=2.0):
+            if reply.ok is not None:
+                locators = json.loads(reply.ok.payload.to_string()).get("locators", [])
+        print(json.dumps({"listen": locators}), flush=True)
+        stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_router(sys.argv[1:] or ["tcp/127.0.0.1:0"]))
