@@ -50,6 +50,7 @@ class RunState:
     router: list[str]
     launcher_pid: int
     pids: dict[str, int] = field(default_factory=dict)
+    """Service name -> pid, plus `router`."""
     log_dir: str = ""
 
     def save(self, path: Path) -> None:
@@ -122,7 +123,8 @@ class Launcher:
         self._wait_alive(started)
         self.report(f"all {len(self.definitions)} services alive in {time.monotonic() - started:.1f} s "
                     f"(namespace {self.keys.namespace}, router {', '.join(self.router_endpoints)}, logs {self.log_dir})")
-        return RunState(self.keys.namespace, self.router_endpoints, os.getpid(), {n: p.pid for n, p in self._procs.items()}, str(self.log_dir))
+        pids = {n: p.pid for n, p in self._procs.items()} | {"router": self._router.pid}
+        return RunState(self.keys.namespace, self.router_endpoints, os.getpid(), pids, str(self.log_dir))
 
     def _start_router(self) -> None:
         log = open(self.log_dir / "router.log", "w")

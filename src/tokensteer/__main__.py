@@ -1,0 +1,3 @@
+from tokensteer.cli import app
+
+app(prog_name="tokensteer")

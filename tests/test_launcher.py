@@ -1,0 +1,137 @@
+"""`tokensteer up / status / down` with real service processes over a real Zenoh router."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from tokensteer.definitions import load_definitions
+from tokensteer_proto.settings import ZenohSettings
+
+REPO = Path(__file__).resolve().parents[1]
+TOKENSTEER = [sys.executable, "-m", "tokensteer"]
+
+
+class Up:
+    """A `tokensteer up` process whose output is collected line by line."""
+
+    def __init__(self, state_dir: Path, *args: str, compose: Path | None = None) -> None:
+        env = {**os.environ, "TOKENSTEER_STATE_DIR": str(state_dir), "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+        if compose is not None:
+            env["TOKENSTEER_COMPOSE_FILE"] = str(compose)
+        self.env = env
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen([*TOKENSTEER, "up", *args], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    def wait_for(self, pattern: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self.lines:
+                if re.search(pattern, line):
+                    return line
+            if self.proc.poll() is not None and not any(re.search(pattern, l) for l in self.lines):
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{pattern!r} not seen; output:\n" + "\n".join(self.lines))
+
+    def cli(self, *args: str) -> str:
+        return subprocess.run([*TOKENSTEER, *args], cwd=REPO, env=self.env, capture_output=True, text=True, timeout=60, check=True).stdout
+
+    def state(self) -> dict:
+        return json.loads((Path(self.env["TOKENSTEER_STATE_DIR"]) / "up.json").read_text())
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped) counts as gone
+    return Path(f"/proc/{pid}/stat").exists() and Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+
+
+def test_compose_defines_every_service():
+    names = [d.name for d in load_definitions(REPO / "compose.yaml")]
+    assert names == ["kinematics", "intent", "policy", "sim"]
+
+
+def test_compose_file_validates():
+    """`docker-compose config` parses and validates the file without a Docker engine."""
+    tool = next((t for t in ("docker-compose", "podman-compose") if subprocess.run(["which", t], capture_output=True).returncode == 0), None)
+    if tool is None:
+        pytest.fail("docker-compose is not installed; `./run test` installs it (Debian package docker-compose)")
+    for files in (["compose.yaml"], ["compose.yaml", "compose.gpu.yaml"]):
+        args = [a for f in files for a in ("-f", f)]
+        result = subprocess.run([tool, *args, "config", "-q"], cwd=REPO, capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr
+
+
+def test_up_status_reject_kill_down(tmp_path):
+    """All four services come up as processes, reject garbage, are reported when killed, and go down cleanly."""
+    up = Up(tmp_path)
+    try:
+        line = up.wait_for(r"all 4 services alive in", timeout_s=60)
+        seconds = float(re.search(r"alive in ([\d.]+) s", line)[1])
+        assert seconds < 30, line
+        state = up.state()
+        rows = json.loads(up.cli("status", "--json"))
+        assert sorted(r["service"] for r in rows) == ["intent", "kinematics", "policy", "sim"]
+
+        # Garbage on every key each service listens on: rejected, counted, service keeps running.
+        with zenoh.open(ZenohSettings(mode="client", connect=state["router"]).to_config()) as session:
+            for row in rows:
+                for key in row["keys"]:
+                    session.put(key, b"\xc1not msgpack")
+            time.sleep(2.5)  # > 2 heartbeats
+        after = {r["service"]: r for r in json.loads(up.cli("status", "--json"))}
+        assert sorted(after) == ["intent", "kinematics", "policy", "sim"]
+        for row in rows:
+            assert after[row["service"]]["counters"].get("rejected", 0) >= len(row["keys"]) > 0, after[row["service"]]
+
+        os.kill(state["pids"]["intent"], signal.SIGKILL)
+        up.wait_for(r"intent: liveliness lost", timeout_s=15)
+        up.wait_for(r"intent: killed by SIGKILL", timeout_s=15)
+        assert "intent" not in {r["service"] for r in json.loads(up.cli("status", "--json"))}
+
+        assert "down" in up.cli("down")
+        assert up.proc.wait(timeout=30) == 0
+        up.wait_for(r"down: ", timeout_s=5)
+        for name, pid in state["pids"].items():
+            assert not _pid_alive(pid), f"{name} (pid {pid}) outlived `tokensteer down`"
+    finally:
+        if up.proc.poll() is None:
+            up.proc.kill()
+
+
+def test_two_deployments_at_once_do_not_hear_each_other(tmp_path):
+    compose = REPO / "tests/support/compose.echo.yaml"
+    a, b = Up(tmp_path / "a", "--namespace", "run-a", compose=compose), Up(tmp_path / "b", "--namespace", "run-b", compose=compose)
+    try:
+        for up in (a, b):
+            up.wait_for(r"all 1 services alive", timeout_s=30)
+        state_a, state_b = a.state(), b.state()
+        assert state_a["router"] != state_b["router"]
+        # Ask a's router about b's namespace, and b's about a's: nobody is there.
+        assert json.loads(a.cli("status", "--json", "--namespace", "run-b", "--connect", state_a["router"][0])) == []
+        assert json.loads(b.cli("status", "--json", "--namespace", "run-a", "--connect", state_b["router"][0])) == []
+        assert [r["service"] for r in json.loads(a.cli("status", "--json"))] == ["echo"]
+    finally:
+        for up in (a, b):
+            up.proc.send_signal(signal.SIGINT)
+        for up in (a, b):
+            assert up.proc.wait(timeout=30) == 0
