@@ -34,8 +34,8 @@ PAD_HALF = (0.011, 0.004, 0.0175)
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 2, 1
 WORLD_CONTYPE, WORLD_CONAFFINITY = 1, 1
 
-EXTERIOR_CAMERA_POS = (-0.25, 1.05, 0.8)
-EXTERIOR_CAMERA_TARGET = (0.45, -0.05, 0.12)
+EXTERIOR_CAMERA_POS = (-0.1, 0.72, 0.62)
+EXTERIOR_CAMERA_TARGET = (0.48, -0.05, 0.08)
 
 
 @dataclass(frozen=True)
@@ -285,7 +285,7 @@ def _add_world(spec: mujoco.MjSpec, shadows: bool) -> None:
     cam.name = NAMES.exterior_camera
     cam.pos = EXTERIOR_CAMERA_POS
     cam.quat = look_at_quat(EXTERIOR_CAMERA_POS, EXTERIOR_CAMERA_TARGET)
-    cam.fovy = 58.0
+    cam.fovy = 52.0
 
 
 def build_spec(shadows: bool = False, mesh_root: Path | None = None) -> mujoco.MjSpec:

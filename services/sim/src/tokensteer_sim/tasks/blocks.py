@@ -1,0 +1,220 @@
+"""Block tasks: block_bowl, language_blocks (around a bowl) and scattered_blocks."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from ..errors import TaskError
+from ..experts import WaypointExpert, grasp_yaw, pick_and_place
+from ..objects import COLOURS, bowl, free_box
+from ..physics import Physics
+from .base import Expert, Task, register
+
+CUBE = (0.0225, 0.0225, 0.0225)
+BAR = (0.045, 0.02, 0.02)
+"""Rectangular block half sizes: 9 cm long, 4 cm square section."""
+BOWL_RADIUS, BOWL_HEIGHT = 0.07, 0.05
+BOWL_CENTRE = np.array([0.45, 0.0])
+"""Under the gripper at HOME_Q."""
+RING = 0.16
+DIRECTIONS = {"forward": (1, 0), "back": (-1, 0), "left": (0, 1), "right": (0, -1)}
+
+
+def body_yaw(physics: Physics, body: str) -> float:
+    m = physics.data.body(body).xmat.reshape(3, 3)
+    return float(np.arctan2(m[1, 0], m[0, 0]))
+
+
+def body_pos(physics: Physics, body: str) -> np.ndarray:
+    return physics.data.body(body).xpos.copy()
+
+
+class _BlockTask(Task):
+    """Shared machinery: blocks (name -> half size), an optional bowl, pick detection, ee path."""
+
+    blocks: dict[str, tuple[tuple[float, float, float], str]]
+    """name -> (half size, colour)."""
+    has_bowl = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.picked: str | None = None
+        self.rest_z: dict[str, float] = {}
+
+    def build(self, spec: mujoco.MjSpec) -> None:
+        if self.has_bowl:
+            bowl(spec, "bowl", BOWL_RADIUS, BOWL_HEIGHT)
+        for name, (half, colour) in self.blocks.items():
+            free_box(spec, name, half, COLOURS[colour], mass=0.05 if half == CUBE else 0.07, friction=1.2)
+
+    def bind(self, physics: Physics) -> None:
+        super().bind(physics)
+        self.geoms = {n: frozenset({physics.model.geom(f"{n}_geom").id}) for n in self.blocks}
+
+    def reset(self, physics: Physics, rng: np.random.Generator, instruction: str | None = None) -> None:
+        self.picked = None
+        super().reset(physics, rng, instruction)
+        self.rest_z = {n: float(body_pos(physics, n)[2]) for n in self.blocks}
+
+    def after_step(self, physics: Physics) -> None:
+        super().after_step(physics)
+        if self.picked is None:
+            for n in self.blocks:
+                if body_pos(physics, n)[2] > self.rest_z.get(n, 0.0) + 0.03 and physics.grasped(self.geoms[n]):
+                    self.picked = n
+                    break
+
+    def in_bowl(self, physics: Physics, name: str) -> bool:
+        p = body_pos(physics, name)
+        centre = physics.data.body("bowl").xpos
+        return bool(
+            np.linalg.norm(p[:2] - centre[:2]) < BOWL_RADIUS - 0.005 and p[2] < BOWL_HEIGHT + 0.01
+            and not physics.touching(physics.finger_geoms, self.geoms[name])
+        )
+
+    def place_bowl_and_ring(self, physics: Physics, rng: np.random.Generator, order: list[str]) -> dict[str, str]:
+        """Bowl near BOWL_CENTRE and `order` blocks at forward/back/left/right; returns block -> direction."""
+        centre = BOWL_CENTRE + rng.uniform(-0.02, 0.02, 2)
+        self.set_mocap(physics, "bowl", [*centre, 0.0])
+        where = {}
+        for name, direction in zip(order, DIRECTIONS):
+            dx, dy = DIRECTIONS[direction]
+            half = self.blocks[name][0]
+            xy = centre + RING * np.array([dx, dy]) + rng.uniform(-0.01, 0.01, 2)
+            # Bars lie tangentially so the ring stays clear of the bowl.
+            yaw = (np.pi / 2 if dx else 0.0) if half != CUBE else 0.0
+            self.set_free_pose(physics, name, [*xy, half[2] + 0.001], yaw + rng.uniform(-0.25, 0.25))
+            where[name] = direction
+        return where
+
+    def block_expert(self, physics: Physics, block: str) -> Expert:
+        if block not in self.blocks:
+            raise TaskError(f"no block {block!r}; blocks: {sorted(self.blocks)}")
+        half = self.blocks[block][0]
+        symmetry = np.pi / 2 if half == CUBE else np.pi
+        return WaypointExpert(pick_and_place(
+            obj_pos=lambda p: body_pos(p, block),
+            obj_yaw=lambda p: grasp_yaw(body_yaw(p, block), symmetry),
+            place_pos=lambda p: p.data.body("bowl").xpos.copy(),
+            grasp_z=half[2] + 0.002,
+            place_z=BOWL_HEIGHT + 0.05,
+        ))
+
+    def info(self) -> dict[str, Any]:
+        return {"picked": self.picked}
+
+
+@register
+class BlockBowl(_BlockTask):
+    """Four coloured cubes left/right/front/back of a bowl; the instruction does not say which."""
+
+    name = "block_bowl"
+    instructions = ("pick up the block and place it in the bowl",)
+    blocks = {f"block_{c}": (CUBE, c) for c in ("red", "yellow", "green", "purple")}
+
+    def initialize_episode(self, physics: Physics, rng: np.random.Generator) -> None:
+        order = list(self.blocks)
+        rng.shuffle(order)
+        self.direction_of = self.place_bowl_and_ring(physics, rng, order)
+        self.block_in = {d: b for b, d in self.direction_of.items()}
+
+    def success(self, physics: Physics) -> bool:
+        return any(self.in_bowl(physics, b) for b in self.blocks)
+
+    def expert(self, physics: Physics, rng: np.random.Generator, block: str | None = None, direction: str | None = None) -> Expert:
+        """Pick `block` (a block name), or the block in `direction`, or one at random from `rng`."""
+        if direction is not None:
+            if direction not in self.block_in:
+                raise TaskError(f"direction {direction!r} is not one of {sorted(self.block_in)}")
+            block = self.block_in[direction]
+        if block is None:
+            block = sorted(self.blocks)[int(rng.integers(len(self.blocks)))]
+        return self.block_expert(physics, block)
+
+    def info(self) -> dict[str, Any]:
+        picked = self.picked
+        return {"picked": picked, "picked_direction": self.direction_of.get(picked) if picked else None}
+
+
+LANGUAGE_BLOCKS = {
+    "blue_cube": (CUBE, "blue"),
+    "green_cube": (CUBE, "green"),
+    "blue_bar": (BAR, "blue"),
+    "green_bar": (BAR, "green"),
+}
+LANGUAGE_TARGETS = {
+    "pick up the blue cube and place it in the bowl": "blue_cube",
+    "pick up the green cube and place it in the bowl": "green_cube",
+    "pick up the blue rectangular block and place it in the bowl": "blue_bar",
+    "pick up the green rectangular block and place it in the bowl": "green_bar",
+}
+
+
+@register
+class LanguageBlocks(_BlockTask):
+    """Blue/green cube and blue/green rectangular block around a bowl; the instruction names one."""
+
+    name = "language_blocks"
+    instructions = tuple(LANGUAGE_TARGETS)
+    blocks = LANGUAGE_BLOCKS
+
+    def choose_instruction(self, rng: np.random.Generator, instruction: str | None) -> str:
+        if instruction is None:
+            return self.instructions[int(rng.integers(len(self.instructions)))]
+        return super().choose_instruction(rng, instruction)
+
+    @property
+    def target(self) -> str:
+        return LANGUAGE_TARGETS[self.instruction]
+
+    def initialize_episode(self, physics: Physics, rng: np.random.Generator) -> None:
+        order = list(self.blocks)
+        rng.shuffle(order)
+        self.direction_of = self.place_bowl_and_ring(physics, rng, order)
+
+    def success(self, physics: Physics) -> bool:
+        return self.in_bowl(physics, self.target)
+
+    def expert(self, physics: Physics, rng: np.random.Generator, block: str | None = None) -> Expert:
+        return self.block_expert(physics, block or self.target)
+
+    def info(self) -> dict[str, Any]:
+        return {"picked": self.picked, "target": self.target, "target_direction": self.direction_of[self.target]}
+
+
+@register
+class ScatteredBlocks(_BlockTask):
+    """Four blocks at random positions and orientations; lift any one of them 8 cm."""
+
+    name = "scattered_blocks"
+    instructions = ("pick up the block",)
+    blocks = {f"block_{c}": (CUBE, c) for c in ("red", "yellow", "green", "blue")}
+    has_bowl = False
+    LIFT = 0.08
+
+    def initialize_episode(self, physics: Physics, rng: np.random.Generator) -> None:
+        placed: list[np.ndarray] = []
+        for name in self.blocks:
+            for _ in range(1000):
+                xy = np.array([rng.uniform(0.33, 0.62), rng.uniform(-0.22, 0.22)])
+                if all(np.linalg.norm(xy - o) > 0.09 for o in placed):
+                    break
+            placed.append(xy)
+            self.set_free_pose(physics, name, [*xy, CUBE[2] + 0.001], rng.uniform(-np.pi, np.pi))
+
+    def lifted(self, physics: Physics, name: str) -> bool:
+        return bool(body_pos(physics, name)[2] > CUBE[2] + self.LIFT and physics.grasped(self.geoms[name]))
+
+    def success(self, physics: Physics) -> bool:
+        return any(self.lifted(physics, b) for b in self.blocks)
+
+    def expert(self, physics: Physics, rng: np.random.Generator, block: str | None = None) -> Expert:
+        if block is None:  # the block nearest the gripper
+            tool = physics.tool_pos[:2]
+            block = min(self.blocks, key=lambda b: np.linalg.norm(body_pos(physics, b)[:2] - tool))
+        expert = self.block_expert(physics, block)
+        expert.waypoints = expert.waypoints[:5]  # above, down, close, lift
+        return expert
