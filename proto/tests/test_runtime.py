@@ -1,0 +1,93 @@
+"""The service runtime in one process: handlers, rejections, error isolation, queries, settings."""
+
+import time
+
+import numpy as np
+import pytest
+
+from tokensteer_proto import codec
+from tokensteer_proto.errors import IntentError
+from tokensteer_proto.messages import DirectionIntent, NormStats, PolicySpec
+from tokensteer_proto.runtime import QueryError, Service
+from tokensteer_proto.settings import ServiceSettings, ZenohSettings
+from tokensteer_proto.testing import peer_settings, unique_namespace
+
+
+class Recorder(Service):
+    name = "recorder"
+
+    def setup(self) -> None:
+        self.seen: list[DirectionIntent] = []
+        self.subscribe(self.keys.intent_direction, DirectionIntent, self.on_intent, fifo=True)
+        self.serve(self.keys.policy_spec, None, self.spec)
+
+    def on_intent(self, msg: DirectionIntent) -> None:
+        if msg.source == "refuse":
+            raise IntentError("refused on purpose")
+        if msg.source == "crash":
+            raise RuntimeError("a bug")
+        self.seen.append(msg)
+
+    def spec(self) -> PolicySpec:
+        if not self.seen:
+            raise IntentError("no intent yet")
+        return self.message(PolicySpec, spec_version="s", horizon=10, action_dim=8, normalization="quantile",
+                            stats=NormStats(q01=-np.ones(8), q99=np.ones(8)), tokenizer_files={})
+
+
+def _wait(cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return cond()
+
+
+def test_handlers_rejections_and_errors_never_stop_the_service():
+    ns = unique_namespace()
+    with Recorder(peer_settings(ns, "a")) as rec:
+        with Service(peer_settings(ns, "b", listen=False, connect=rec.listen_locators())) as peer:
+            assert _wait(lambda: any(True for _ in peer.session.liveliness().get(rec.keys.alive("recorder"), timeout=0.5)))
+            time.sleep(0.3)
+            with pytest.raises(QueryError, match="no intent yet"):
+                peer.query(peer.keys.policy_spec, None, PolicySpec, timeout_s=2.0)
+            for source in ("refuse", "crash", "ok"):
+                peer.publish(peer.keys.intent_direction, peer.message(DirectionIntent, active=False, source=source))
+            peer.session.put(peer.keys.intent_direction, b"\x00\x01garbage")
+            peer.session.put(peer.keys.intent_direction, codec.encode(peer.message(DirectionIntent, active=False, source="ok")))
+            assert _wait(lambda: len(rec.seen) == 2)
+            counters = rec.counters.snapshot()
+            assert counters["rejected"] == 1 and counters["errors"] == 1 and counters["refused"] >= 2
+            assert peer.query(peer.keys.policy_spec, None, PolicySpec, timeout_s=2.0).horizon == 10
+
+
+def test_query_without_server_raises():
+    with Service(peer_settings(unique_namespace(), "solo")) as svc:
+        with pytest.raises(QueryError, match="no answer"):
+            svc.query(svc.keys.policy_spec, None, PolicySpec, timeout_s=0.3)
+
+
+def test_settings_from_environment(monkeypatch):
+    monkeypatch.setenv("TOKENSTEER_NAMESPACE", "lab-2")
+    monkeypatch.setenv("TOKENSTEER_ZENOH__MODE", "client")
+    monkeypatch.setenv("TOKENSTEER_ZENOH__CONNECT", '["tcp/127.0.0.1:7447"]')
+    monkeypatch.setenv("TOKENSTEER_ZENOH__LEASE_MS", "2500")
+    settings = ServiceSettings()
+    assert settings.keys.prefix == "lab-2/tokensteer/v1"
+    assert settings.zenoh.connect == ["tcp/127.0.0.1:7447"] and settings.zenoh.lease_ms == 2500
+    settings.zenoh.to_config()
+
+
+@pytest.mark.parametrize("bad", [
+    {"mode": "client"},  # a client needs a router
+    {"acl_file": "/nonexistent/acl.json5"},
+    {"usrpwd_user": "alice"},  # password missing
+    {"lease_ms": 5},
+])
+def test_bad_zenoh_settings_are_rejected(bad):
+    with pytest.raises(ValueError):
+        ZenohSettings(**bad)
+
+
+def test_bad_namespace_is_rejected():
+    with pytest.raises(ValueError):
+        ServiceSettings(namespace="a/b")
