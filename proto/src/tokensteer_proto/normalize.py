@@ -62,10 +62,11 @@ class Normalizer:
             raise SpecMismatchError(f"array of shape {arr.shape} does not end in action_dim {self.action_dim}")
         return arr
 
-    def normalize(self, x: np.ndarray) -> np.ndarray:
-        """Raw actions -> normalised actions (quantile: clipped to [-1, 1] when `clip`)."""
+    def normalize(self, x: np.ndarray, clip: bool | None = None) -> np.ndarray:
+        """Raw actions -> normalised actions (quantile: clipped to [-1, 1] when `clip`, which
+        defaults to the normaliser's own setting)."""
         y = (self._check(x) - self._offset) / self._scale - self._shift
-        if self.clip and self.mode == "quantile":
+        if (self.clip if clip is None else clip) and self.mode == "quantile":
             y = np.clip(y, -1.0, 1.0)
         return y
 

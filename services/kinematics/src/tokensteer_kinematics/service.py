@@ -1,0 +1,173 @@
+"""The kinematics service: DirectionIntent + RobotState + PolicySpec -> SteeringTokens.
+
+It asks the policy for its spec at start (retrying until one answers) and recompiles whenever
+the policy publishes a new one. An active intent is turned into tokens at once and then again
+at `publish_hz` from the newest robot state until it is released or goes quiet for
+`intent_hold_s`; every message expires `ttl_s` after it is made. Bad intents, a missing or
+unusable spec and stale robot state are typed errors: counted (by error class), logged, never fatal.
+"""
+
+from __future__ import annotations
+
+import time
+
+from pydantic import Field
+
+from tokensteer_proto.errors import SpecMismatchError, StaleError, TokensteerError
+from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState
+from tokensteer_proto.runtime import Service
+from tokensteer_proto.settings import ServiceSettings
+
+from .model import PandaModel
+from .steering import Limits, SteeringSpec, resolve_direction, steering_tokens
+
+
+class KinematicsSettings(ServiceSettings):
+    """Settings of the kinematics service (env `TOKENSTEER_<FIELD>`)."""
+
+    ttl_s: float = Field(default=0.3, gt=0.0, le=10.0)
+    """Steering tokens must not be injected later than this after they were made (s)."""
+    state_max_age_s: float = Field(default=0.5, gt=0.0, le=10.0)
+    """Robot state older than this (since it arrived) is stale: no tokens are made from it (s)."""
+    intent_hold_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    """An active intent not refreshed for this long is dropped (s)."""
+    publish_hz: float = Field(default=15.0, gt=0.0, le=200.0)
+    """Rate at which tokens are re-made from fresh state while an intent is active."""
+    spec_timeout_s: float = Field(default=0.5, gt=0.0, le=30.0)
+    """How long one spec query waits for the policy (s)."""
+    spec_retry_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    """How often the spec is asked for again while none is known (s)."""
+    damping_threshold: float = Field(default=0.05, gt=0.0)
+    """Smallest Jacobian singular value (m/rad) below which the pseudo-inverse is damped."""
+    damping_max: float = Field(default=0.05, ge=0.0)
+    """Damping at a singularity."""
+    velocity_fraction: float = Field(default=1.0, gt=0.0, le=1.0)
+    """Fraction of the Panda's joint-velocity limits steering may use."""
+    position_margin: float = Field(default=0.02, ge=0.0, le=0.5)
+    """Closest a joint may get to its position limit within the horizon (rad)."""
+    fit_range: bool = True
+    """Scale the whole velocity into the policy's encodable action range instead of clipping joints."""
+
+
+class KinematicsService(Service):
+    """Publishes SteeringTokens for the active DirectionIntent."""
+
+    name = "kinematics"
+    settings: KinematicsSettings
+
+    def __init__(self, settings: KinematicsSettings, model: PandaModel | None = None) -> None:
+        super().__init__(settings)
+        self.tick_hz = settings.publish_hz
+        self._model = model or PandaModel()
+        self._limits = Limits(settings.damping_threshold, settings.damping_max, settings.velocity_fraction,
+                              settings.position_margin)
+        self._spec: SteeringSpec | None = None
+        self._spec_fingerprint = ""
+        self._next_spec_try = 0.0
+        self._intent: DirectionIntent | None = None
+        self._intent_at = 0.0
+        self._last_error = ""
+
+    @property
+    def spec(self) -> SteeringSpec | None:
+        """The compiled policy spec in use (None until a policy answered)."""
+        return self._spec
+
+    def setup(self) -> None:
+        self.subscribe(self.keys.intent_direction, DirectionIntent, self.on_intent)
+        self.subscribe(self.keys.policy_spec, PolicySpec, self.on_spec, fifo=True)
+        self._state = self.subscribe(self.keys.robot_state, RobotState)
+        self.set_health("degraded", "waiting for the policy spec")
+
+    # ----- spec ---------------------------------------------------------------------------
+    def _fetch_spec(self) -> None:
+        self._next_spec_try = time.monotonic() + self.settings.spec_retry_s
+        try:
+            spec = self.query(self.keys.policy_spec, None, PolicySpec, self.settings.spec_timeout_s)
+        except TokensteerError as exc:  # QueryError or DecodeError
+            self._failed(exc, quiet=True)
+            return
+        self.on_spec(spec)
+
+    def on_spec(self, spec: PolicySpec) -> None:
+        """Install a (new) policy spec; an unusable one is refused and the old one kept."""
+        try:
+            compiled = SteeringSpec.from_policy_spec(spec)
+        except TokensteerError as exc:
+            self._failed(exc)
+            raise
+        fingerprint = f"{compiled.version}:{compiled.tokenizer.fingerprint()}"
+        if fingerprint == self._spec_fingerprint:
+            return
+        self._spec, self._spec_fingerprint = compiled, fingerprint
+        self.count("specs")
+        self.set_health("ok", f"spec {compiled.version}")
+        self.log.info("spec", extra={"spec_version": compiled.version, "vocab": compiled.tokenizer.vocab_size,
+                                     "horizon": compiled.horizon, "normalization": compiled.normalizer.mode})
+
+    # ----- intents ------------------------------------------------------------------------
+    def on_intent(self, intent: DirectionIntent) -> None:
+        if not intent.active:
+            if self._intent is not None:
+                self.count("released")
+            self._intent = None
+            return
+        try:
+            resolve_direction(intent.direction, intent.vector)
+        except TokensteerError as exc:
+            self._failed(exc)
+            raise
+        self._intent, self._intent_at = intent, time.monotonic()
+        self._steer(raise_errors=True)
+
+    def tick(self, now: float) -> None:
+        if self._spec is None and time.monotonic() >= self._next_spec_try:
+            self._fetch_spec()
+        if self._intent is not None:
+            if time.monotonic() - self._intent_at > self.settings.intent_hold_s:
+                self._intent = None
+                self.count("intent_expired")
+                return
+            self._steer(raise_errors=False)
+
+    def _steer(self, *, raise_errors: bool) -> None:
+        intent = self._intent
+        assert intent is not None
+        try:
+            if self._spec is None:
+                raise SpecMismatchError("no policy spec yet: cannot speak the policy's tokens")
+            state = self._state.latest()
+            age = self._state.age()
+            if state is None or age > self.settings.state_max_age_s:
+                raise StaleError(f"robot state is {age:.3f}s old (limit {self.settings.state_max_age_s}s)")
+            self._seq += 1
+            tokens = steering_tokens(
+                intent.direction, intent.vector, intent.magnitude, state.joint_position, state.gripper_position,
+                self._spec, sender=f"{self.name}.{self.instance}"[:64], seq=self._seq, ttl_s=self.settings.ttl_s,
+                episode_id=state.episode_id, model=self._model, limits=self._limits, fit_range=self.settings.fit_range,
+            )
+        except TokensteerError as exc:
+            self._failed(exc, quiet=not raise_errors)
+            if raise_errors:
+                raise
+            return
+        self.publish(self.keys.steering_tokens, tokens)
+        self._last_error = ""
+        if tokens.speed_scale < 1.0:
+            self.count("scaled")
+
+    def _failed(self, exc: TokensteerError, *, quiet: bool = False) -> None:
+        """Count an error by class; from the periodic path, log only when the error changes."""
+        kind = type(exc).__name__
+        self.count(kind)
+        if quiet and kind != self._last_error:
+            self.log.warning("refused", extra={"error": kind, "reason": str(exc)[:300]})
+        self._last_error = kind
+
+
+def main() -> int:
+    """Entry point: `python -m tokensteer_kinematics`."""
+    return KinematicsService(KinematicsSettings()).run()
+
+
+__all__ = ["KinematicsService", "KinematicsSettings", "main"]
