@@ -130,6 +130,16 @@ def test_two_deployments_at_once_do_not_hear_each_other(tmp_path):
         assert json.loads(a.cli("status", "--json", "--namespace", "run-b", "--connect", state_a["router"][0])) == []
         assert json.loads(b.cli("status", "--json", "--namespace", "run-a", "--connect", state_b["router"][0])) == []
         assert [r["service"] for r in json.loads(a.cli("status", "--json"))] == ["echo"]
+
+        # A frozen service keeps its liveliness (its lease has not run out) but misses heartbeats.
+        echo_pid = state_a["pids"]["echo"]
+        os.kill(echo_pid, signal.SIGSTOP)
+        try:
+            a.wait_for(r"echo: no heartbeat for [\d.]+ s", timeout_s=10)
+        finally:
+            os.kill(echo_pid, signal.SIGCONT)
+        a.wait_for(r"echo: heartbeat resumed", timeout_s=10)
+        assert not any("echo:" in line for line in b.lines if "heartbeat" in line)
     finally:
         for up in (a, b):
             up.proc.send_signal(signal.SIGINT)

@@ -106,6 +106,9 @@ class Launcher:
         self._session: zenoh.Session | None = None
         self._alive_events: queue.Queue[tuple[str, bool]] = queue.Queue()
         self._liveliness: object | None = None
+        self._health: object | None = None
+        self._last_beat: dict[str, float] = {}
+        self._silent: set[str] = set()
         self.alive: set[str] = set()
 
     # ----- start ----------------------------------------------------------------------------
@@ -116,6 +119,10 @@ class Launcher:
         self._session = zenoh.open(client_settings(self.router_endpoints).to_config())
         self._liveliness = self._session.liveliness().declare_subscriber(
             self.keys.alive(), lambda s: self._alive_events.put((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)), history=True
+        )
+        # Liveliness only says a session is connected; the heartbeat says the service loop runs.
+        self._health = self._session.declare_subscriber(
+            self.keys.health(), lambda s: self._last_beat.__setitem__(str(s.key_expr).split("/")[-2], time.monotonic())
         )
         started = time.monotonic()
         for definition in self.definitions:
@@ -182,11 +189,20 @@ class Launcher:
             changes.append((service, up))
 
     # ----- supervise ------------------------------------------------------------------------
-    def supervise(self, stop: threading.Event) -> None:
-        """Report liveliness changes and exits until `stop` is set."""
+    def supervise(self, stop: threading.Event, heartbeat_deadline_s: float = 3.0) -> None:
+        """Report liveliness changes, missed heartbeats and exits until `stop` is set."""
         while not stop.wait(0.1):
             for service, up in self._drain_alive():
                 self.report(f"{service}: liveliness {'regained' if up else 'lost'}")
+            now = time.monotonic()
+            for service in self.alive:
+                silent_for = now - self._last_beat.get(service, now)
+                if silent_for > heartbeat_deadline_s and service not in self._silent:
+                    self._silent.add(service)
+                    self.report(f"{service}: no heartbeat for {silent_for:.1f} s (frozen or overloaded)")
+                elif silent_for <= heartbeat_deadline_s and service in self._silent:
+                    self._silent.discard(service)
+                    self.report(f"{service}: heartbeat resumed")
             for name, proc in self._procs.items():
                 if name not in self._exited and proc.poll() is not None:
                     self._exited.add(name)
