@@ -27,17 +27,17 @@ class FilterSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    process_noise: float = Field(default=4.0, gt=0.0)
+    process_noise: float = Field(default=8.0, gt=0.0)
     """q: how fast the intended velocity may change, (unit/s)^2 per second (Q = q*dt*I)."""
     measurement_noise: float = Field(default=0.1, gt=0.0)
     """r: variance of one velocity sample, unit^2 (R = r*I). Larger = smoother and slower."""
-    on_confidence: float = Field(default=0.5, gt=0.0, le=1.0)
+    on_confidence: float = Field(default=0.7, gt=0.0, le=1.0)
     """A direction may become active only at or above this confidence."""
     off_confidence: float = Field(default=0.3, ge=0.0, le=1.0)
     """An active direction is released below this (hysteresis: off < on)."""
     full_speed: float = Field(default=0.5, gt=0.0)
     """Filtered speed (in the sample's units) at which a continuous sample counts as fully confident."""
-    dwell_s: float = Field(default=0.2, ge=0.0, le=5.0)
+    dwell_s: float = Field(default=0.15, ge=0.0, le=5.0)
     """Continuous input: how long a direction must persist before it becomes active or replaces another."""
     dwell_discrete_s: float = Field(default=0.0, ge=0.0, le=5.0)
     """Discrete input (key presses, classifier outputs): the same, usually 0 (act on the first press)."""
