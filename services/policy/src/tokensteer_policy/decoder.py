@@ -67,6 +67,8 @@ class DecodeResult:
     total_ms: float
     step_ms: list[float] = field(default_factory=list)
     forward_passes: int = 0
+    logits: list[torch.Tensor] | None = None
+    """With `keep_logits`: the logits that predicted each position, prefix first."""
 
     @property
     def action_fast_ids(self) -> list[int]:
@@ -142,6 +144,7 @@ def decode(
     constraint: FastGrammar | None = None,
     force_prefix: bool | None = None,
     top_k: int = 5,
+    keep_logits: bool = False,
 ) -> DecodeResult:
     """Decode one action span with positions [b, b+w) forced to `steering_ids` (FAST ids).
 
@@ -289,4 +292,5 @@ def decode(
         total_ms=total_ms,
         step_ms=step_ms,
         forward_passes=passes,
+        logits=[rows[s] for s in range(len(seq))] if keep_logits else None,
     )

@@ -1,0 +1,142 @@
+"""The steering decoder over LeRobot's real π0-FAST classes (tiny random weights, real loading path)."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from tokensteer_policy.codec import ActionCodec
+from tokensteer_policy.decoder import Sampling, decode
+from tokensteer_policy.grammar import FastGrammar
+from tokensteer_policy.lerobot_backend import CheckpointError, Pi0FastModel, load_policy
+from tokensteer_policy.testing import constant_chunk, make_obs
+from tokensteer_proto.messages import NormStats
+from tokensteer_proto.normalize import Normalizer
+
+TOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def codec(tiny_policy):
+    norm = Normalizer("quantile", NormStats(q01=np.full(8, -1.0), q99=np.full(8, 1.0)), 8)
+    return ActionCodec(tiny_policy.action_tokenizer, 10, 8, norm)
+
+
+@pytest.fixture(scope="module")
+def grammar(codec):
+    return FastGrammar(codec.counts, codec.n_coeff)
+
+
+def model(policy, stats, layout="training"):
+    return Pi0FastModel(policy, layout=layout, state_q01=stats[0], state_q99=stats[1])
+
+
+def steering(fast_tok, seed=0):
+    return fast_tok.encode(constant_chunk(seed)).tolist()
+
+
+@pytest.mark.parametrize("constrained", [False, True])
+@pytest.mark.parametrize("b,w", [(0, 0), (0, 2), (1, 3)])
+def test_every_step_equals_training_forward(tiny_policy, state_stats, fast_tok, grammar, constrained, b, w):
+    m = model(tiny_policy, state_stats)
+    obs = make_obs(1)
+    steer = steering(fast_tok, 1)
+    r = decode(m, obs, steer, b=b, w=w, max_len=40, constraint=grammar if constrained else None,
+               force_prefix=True, keep_logits=True)
+    block = [m.bos_id, *r.prefix_ids, *r.text_ids]
+    ref = m.teacher_forced_logits(obs, block)
+    got = torch.stack(r.logits)
+    assert got.shape == ref[: len(block) - 1].shape
+    torch.testing.assert_close(got, ref[: len(block) - 1], atol=TOL, rtol=0)
+    # forced positions hold the forced ids
+    span = r.fast_ids.tolist()
+    assert r.forced.sum() == r.window_width == min(w, len(steer) - b)
+    assert span[b : b + r.window_width] == steer[b : b + r.window_width]
+    # free positions are the greedy choice (masked when constrained)
+    for i, f in enumerate(r.forced):
+        if not f:
+            row = r.logits[len(r.prefix_ids) + i]
+            if not constrained:
+                assert r.text_ids[i] == int(torch.argmax(row))
+
+
+def test_one_pass_equals_step_by_step(tiny_policy, state_stats, fast_tok):
+    class Stepwise(Pi0FastModel):
+        passes = 0
+
+        def extend(self, state, token_ids):
+            type(self).passes += len(token_ids)
+            return torch.cat([super(Stepwise, self).extend(state, [t]) for t in token_ids])
+
+    steer = steering(fast_tok, 2)
+    obs = make_obs(2)
+    one = decode(model(tiny_policy, state_stats), obs, steer, b=0, w=6, max_len=30, force_prefix=True, keep_logits=True)
+    step = Stepwise(tiny_policy, layout="training", state_q01=state_stats[0], state_q99=state_stats[1])
+    two = decode(step, obs, steer, b=0, w=6, max_len=30, force_prefix=True, keep_logits=True)
+    assert one.text_ids == two.text_ids
+    assert one.forward_passes + 8 == 1 + Stepwise.passes  # BOS + prefix + 6 forced tokens in one pass
+    torch.testing.assert_close(torch.stack(one.logits), torch.stack(two.logits), atol=TOL, rtol=0)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_lerobot_layout_reproduces_lerobot_decode_exactly(tiny_policy, state_stats, seed):
+    m = model(tiny_policy, state_stats, layout="lerobot")
+    obs = make_obs(seed)
+    r = decode(m, obs, w=0, max_len=60, constraint=None, force_prefix=False)
+    ours = r.prefix_ids + r.text_ids
+    ref = m.lerobot_decode(obs, len(ours) + 2)
+    assert ours == ref[: len(ours)]
+
+
+def test_bos_layout_differs_from_training(tiny_policy, state_stats):
+    """LeRobot 0.6.1 decodes with BOS inside the bidirectional prompt block; its training forward
+    puts BOS first in the causal action block. Same tokens, different logits."""
+    obs = make_obs(4)
+    lr = decode(model(tiny_policy, state_stats, "lerobot"), obs, max_len=20, force_prefix=True, keep_logits=True)
+    tr = model(tiny_policy, state_stats, "training")
+    block = [tr.bos_id, *lr.prefix_ids, *lr.text_ids]
+    ref = tr.teacher_forced_logits(obs, block)[: len(block) - 1]
+    gap = (torch.stack(lr.logits) - ref).abs().max().item()
+    assert gap > 100 * TOL, gap
+
+
+def test_constraint_makes_every_decode_valid(tiny_policy, state_stats, fast_tok, codec, grammar):
+    m = model(tiny_policy, state_stats)
+    steer = steering(fast_tok, 5)
+    bad_free = 0
+    runs = 0
+    for seed in range(4):
+        obs = make_obs(10 + seed)
+        for b, w in ((0, 0), (0, 2), (2, 2)):
+            s = Sampling(mode="sample", temperature=1.0, seed=seed)
+            r = decode(m, obs, steer, b=b, w=w, max_len=100, constraint=grammar, sampling=s)
+            assert r.well_formed == (True, None)
+            d = codec.decode(r.action_fast_ids)
+            assert d.valid, d.reason
+            assert d.actions.shape == (10, 8) and np.isfinite(d.actions).all()
+            free = decode(m, obs, steer, b=b, w=w, max_len=100, constraint=None, sampling=s, force_prefix=True)
+            runs += 1
+            bad_free += (not free.well_formed[0]) or (not codec.decode(free.action_fast_ids).valid)
+    assert bad_free >= runs // 2  # the random model emits garbage when unconstrained
+
+
+def test_strict_loading(tiny_ckpt, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_ckpt.root, bad)
+    sd = load_file(bad / "model.safetensors")
+    key = next(k for k in sd if "layers.0.mlp" in k)
+    save_file({k: v for k, v in sd.items() if k != key}, bad / "model.safetensors")
+    with pytest.raises(CheckpointError, match="missing"):
+        load_policy(bad, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu")
+    sd[key] = torch.zeros(3, 3)
+    save_file(sd, bad / "model.safetensors")
+    with pytest.raises(CheckpointError):
+        load_policy(bad, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu")
+    (bad / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="model.safetensors"):
+        load_policy(bad, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu")
