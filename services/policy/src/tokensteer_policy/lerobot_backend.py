@@ -155,8 +155,11 @@ class Pi0FastModel:
         """openpi's π0-FAST prompt: lower-cased task and the state digitised into 256 bins."""
         s = np.asarray(state, dtype=np.float64)
         if self.state_q01 is not None and self.state_q99 is not None:
-            width = np.where(self.state_q99 - self.state_q01 == 0, 1e-8, self.state_q99 - self.state_q01)
-            s = np.clip((s - self.state_q01) / width * 2 - 1, -1, 1)
+            lo, hi = self.state_q01[: s.size], self.state_q99[: s.size]
+            if lo.size != s.size:
+                raise ValueError(f"state stats cover {lo.size} dims, the state has {s.size}")
+            width = np.where(hi - lo == 0, 1e-8, hi - lo)
+            s = np.clip((s - lo) / width * 2 - 1, -1, 1)
         bins = np.digitize(s, bins=np.linspace(-1, 1, 256 + 1)[:-1]) - 1
         text = instruction.lower().strip().replace("_", " ").replace("\n", " ")
         return f"Task: {text}, State: {' '.join(map(str, bins.tolist()))};\n"

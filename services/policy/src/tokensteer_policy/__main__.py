@@ -1,0 +1,3 @@
+from tokensteer_policy.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,134 @@
+"""The policy engine: model + decoder + strict chunk codec, and the spec it announces."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from tokensteer_proto import fast as fastlib
+from tokensteer_proto.errors import SpecMismatchError, TokenizationError
+from tokensteer_proto.messages import NormStats
+from tokensteer_proto.normalize import Normalizer
+
+from .codec import ActionCodec, Decoded
+from .decoder import DecodeResult, Sampling, decode
+from .grammar import FastGrammar
+from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
+from .settings import PolicySettings
+from .tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR, build_tiny_checkpoint
+
+log = logging.getLogger(__name__)
+
+PROMPT_FORMAT = "Task: {instruction lower-cased}, State: {8 state values digitised into 256 bins};\\n"
+_MODES = {"QUANTILES": "quantile", "MEAN_STD": "mean_std", "IDENTITY": "identity"}
+
+
+def read_stats(checkpoint: Path, stats_file: Path | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """`{feature: {stat: array}}` from our stats.json or LeRobot's saved normaliser state."""
+    path = stats_file or checkpoint / STATS_FILE
+    if path.is_file():
+        raw = json.loads(path.read_text())
+        return {f: {k: np.asarray(v, dtype=np.float64) for k, v in s.items()} for f, s in raw.items()}
+    from safetensors.numpy import load_file
+
+    found = sorted(checkpoint.glob("policy_preprocessor_step_*normalizer_processor.safetensors"))
+    if not found:
+        raise CheckpointError(f"no normalisation stats in {checkpoint} ({STATS_FILE} or LeRobot's "
+                              "policy_preprocessor_step_*_normalizer_processor.safetensors); set stats_file")
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for key, value in load_file(str(found[0])).items():
+        feature, _, stat = key.rpartition(".")
+        out.setdefault(feature, {})[stat] = value.astype(np.float64)
+    return out
+
+
+def fast_blob(directory: Path) -> dict[str, bytes]:
+    """The FAST processor directory as `PolicySpec.tokenizer_files` (tokensteer format)."""
+    try:
+        return fastlib.to_blob(directory)
+    except (TokenizationError, OSError) as exc:
+        raise CheckpointError(f"FAST tokenizer {directory} is not in the tokensteer format ({exc}); convert it "
+                              "(docs/policy.md) so other services can encode steering tokens") from exc
+
+
+@dataclass
+class Inference:
+    result: DecodeResult
+    chunk: Decoded
+
+
+class PolicyEngine:
+    """Decodes observations into chunks, steering optional."""
+
+    def __init__(self, model: Pi0FastModel, codec: ActionCodec, *, normalization: str, stats: NormStats,
+                 tokenizer_files: dict[str, bytes], spec_version: str, constrained: bool = True,
+                 sampling: Sampling = Sampling(), max_len: int = 256) -> None:
+        self.model = model
+        self.codec = codec
+        if codec.vocab_size != model.vocab.fast_size:
+            raise SpecMismatchError(f"FAST processor has {codec.vocab_size} ids, the model maps {model.vocab.fast_size}")
+        self.grammar = FastGrammar(codec.counts, codec.n_coeff)
+        self.normalization = normalization
+        self.stats = stats
+        self.tokenizer_files = tokenizer_files
+        self.spec_version = spec_version
+        self.constrained = constrained
+        self.sampling = sampling
+        self.max_len = max_len
+
+    @property
+    def horizon(self) -> int:
+        return self.codec.horizon
+
+    @property
+    def action_dim(self) -> int:
+        return self.codec.action_dim
+
+    def infer(self, observation: Any, steering_ids: Sequence[int] = (), b: int = 0, w: int = 0) -> Inference:
+        """One decode; the chunk is un-normalised only when it decodes strictly to H x D."""
+        r = decode(self.model, observation, steering_ids, b=b, w=w, sampling=self.sampling, max_len=self.max_len,
+                   constraint=self.grammar if self.constrained else None, force_prefix=self.constrained or None)
+        ok, reason = r.well_formed
+        chunk = self.codec.decode(r.action_fast_ids) if ok else Decoded(False, reason)
+        return Inference(r, chunk)
+
+    @classmethod
+    def from_settings(cls, s: PolicySettings) -> PolicyEngine:
+        if s.backend == "tiny":
+            root = Path(s.tiny_dir) if s.tiny_dir else Path(tempfile.mkdtemp(prefix="tokensteer-tiny-"))
+            ckpt_dir = root / "checkpoint"
+            if not (ckpt_dir / "model.safetensors").is_file():
+                build_tiny_checkpoint(root, seed=s.tiny_seed)
+            text_dir, fast_dir = root / TEXT_TOKENIZER_DIR, root / FAST_TOKENIZER_DIR
+        else:
+            ckpt_dir = Path(s.checkpoint)
+            text_dir = s.text_tokenizer or ckpt_dir.parent / TEXT_TOKENIZER_DIR
+            fast_dir = s.fast_tokenizer or ckpt_dir.parent / FAST_TOKENIZER_DIR
+        policy = load_policy(ckpt_dir, text_dir, fast_dir, device=s.device, dtype=s.dtype)
+        stats = read_stats(ckpt_dir, s.stats_file)
+        mapping = {str(k): getattr(v, "name", str(v)) for k, v in policy.config.normalization_mapping.items()}
+        mode = _MODES.get(mapping.get("ACTION", ""), None)
+        if mode is None:
+            raise CheckpointError(f"unsupported action normalisation {mapping.get('ACTION')!r}")
+        dim = int(policy.config.output_features["action"].shape[0])
+        act = stats.get("action", {})
+        norm_stats = NormStats(**{k: act[k][:dim] for k in ("q01", "q99", "mean", "std") if k in act})
+        normalizer = Normalizer(mode, norm_stats, dim)
+        state = stats.get("observation.state", {})
+        model = Pi0FastModel(policy, layout=s.layout, cameras=s.cameras,
+                             state_q01=state.get("q01"), state_q99=state.get("q99"))
+        codec = ActionCodec(policy.action_tokenizer, policy.config.chunk_size, dim, normalizer)
+        files = fast_blob(Path(fast_dir))
+        digest = hashlib.sha256(b"".join(files[k] for k in sorted(files)) + json.dumps(
+            {k: v.tolist() for k, v in act.items()}, sort_keys=True).encode()).hexdigest()[:10]
+        version = s.spec_version or f"{s.backend}-{digest}"
+        sampling = Sampling(mode=s.sampling, temperature=s.temperature, top_p=s.top_p, seed=s.seed)
+        return cls(model, codec, normalization=mode, stats=norm_stats, tokenizer_files=files, spec_version=version,
+                   constrained=s.constrained, sampling=sampling, max_len=s.max_len)

@@ -1,0 +1,141 @@
+"""The policy service: spec queries, inference queries with Token Steering, run-time control, traces.
+
+- `keys.policy_spec` (queryable, bodiless): the PolicySpec; also published at start and whenever
+  the engine changes (`swap_engine`).
+- `keys.policy_infer` (queryable): Observation -> ActionChunk. The freshest SteeringTokens are
+  injected only if unexpired (now <= expires), built for the current spec_version, for this
+  episode (or for no particular episode), of the spec's horizon and with ids in the FAST range.
+- `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w.
+- `keys.policy_trace` (pub): a DecodeTrace of every decode.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from tokensteer_proto.messages import MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SteeringControl, SteeringTokens
+from tokensteer_proto.runtime import Service
+
+from .engine import PROMPT_FORMAT, PolicyEngine
+from .settings import PolicySettings
+
+
+class PolicyService(Service):
+    name = "policy"
+    tick_hz = 10.0
+    settings: PolicySettings
+
+    def __init__(self, settings: PolicySettings, engine: PolicyEngine | None = None) -> None:
+        super().__init__(settings)
+        self.engine = engine if engine is not None else PolicyEngine.from_settings(settings)
+        self.enabled = settings.steering_enabled
+        self.b = settings.window_start
+        self.w = settings.window_width
+        self._steering: SteeringTokens | None = None
+        self._spec = self._make_spec()
+
+    # ------------------------------------------------------------------ setup
+    def setup(self) -> None:
+        self.serve(self.keys.policy_spec, None, self.on_spec)
+        self.serve(self.keys.policy_infer, Observation, self.on_infer)
+        # polled (no handler) so that an inference always sees what arrived before it
+        self._control_in = self.subscribe(self.keys.policy_control, SteeringControl, fifo=True)
+        self._steering_in = self.subscribe(self.keys.steering_tokens, SteeringTokens, fifo=True)
+        self.publish(self.keys.policy_spec, self._spec)
+
+    def tick(self, now: float) -> None:
+        self._pump()
+
+    def _pump(self) -> None:
+        for msg in self._control_in.drain():
+            self.count("in")
+            self.on_control(msg)
+        for msg in self._steering_in.drain():
+            self.count("in")
+            self.on_steering(msg)
+
+    def _make_spec(self) -> PolicySpec:
+        e = self.engine
+        return self.message(PolicySpec, spec_version=e.spec_version, horizon=e.horizon, action_dim=e.action_dim,
+                            normalization=e.normalization, stats=e.stats, tokenizer_files=e.tokenizer_files,
+                            prompt_format=PROMPT_FORMAT)
+
+    def swap_engine(self, engine: PolicyEngine) -> None:
+        """Serve another model; the new spec is announced and old steering is dropped."""
+        self.engine = engine
+        self._steering = None
+        self._spec = self._make_spec()
+        if self.session is not None:
+            self.publish(self.keys.policy_spec, self._spec)
+
+    # --------------------------------------------------------------- handlers
+    def on_spec(self) -> PolicySpec:
+        return self._spec
+
+    def on_control(self, msg: SteeringControl) -> None:
+        self.enabled, self.b, self.w = msg.enabled, msg.window_start, msg.window_width
+        self.log.info("steering control", extra={"enabled": self.enabled, "b": self.b, "w": self.w})
+
+    def on_steering(self, msg: SteeringTokens) -> None:
+        if self._steering is None or msg.stamp >= self._steering.stamp:
+            self._steering = msg
+
+    def usable_steering(self, obs: Observation, now: float | None = None) -> tuple[SteeringTokens | None, str]:
+        """The steering tokens to inject for `obs`, or None and why not."""
+        tok = self._steering
+        if not self.enabled:
+            return None, "disabled"
+        if tok is None:
+            return None, "none"
+        now = time.time() if now is None else now
+        if now > tok.expires:
+            return None, "expired"
+        if tok.spec_version != self.engine.spec_version:
+            return None, "other_spec"
+        if tok.episode_id is not None and tok.episode_id != obs.episode_id:
+            return None, "other_episode"
+        if tok.horizon != self.engine.horizon or tok.ids.size == 0:
+            return None, "bad_shape"
+        if int(tok.ids.min()) < 0 or int(tok.ids.max()) >= self.engine.model.vocab.fast_size:
+            return None, "bad_ids"
+        return tok, "ok"
+
+    def on_infer(self, obs: Observation) -> ActionChunk:
+        self._pump()
+        tok, why = self.usable_steering(obs)
+        self.count(f"steering_{why}")
+        ids = tok.ids.tolist() if tok is not None else []
+        b, w = (self.b, self.w) if tok is not None else (0, 0)
+        try:
+            inf = self.engine.infer(obs, ids, b, w)
+        except Exception as exc:  # a decode failure is an invalid chunk, never a crash
+            self.count("decode_errors")
+            self.log.exception("decode failed")
+            return self.message(ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=False,
+                                reason=f"decode failed: {type(exc).__name__}"[:512], spec_version=self.engine.spec_version)
+        r, c = inf.result, inf.chunk
+        self.count("chunks_valid" if c.valid else "chunks_invalid")
+        steered = r.window_width > 0
+        self.publish(self.keys.policy_trace, self._trace(obs, r, c))
+        return self.message(
+            ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=c.valid, reason=c.reason,
+            actions=c.actions if c.valid else None, steered=steered, window_start=r.window_start,
+            window_width=r.window_width, direction=tok.direction if (tok is not None and steered) else None,
+            spec_version=self.engine.spec_version, decode_ms=r.total_ms,
+        )
+
+    def _trace(self, obs: Observation, r, c) -> DecodeTrace:
+        n = min(len(r.fast_ids), MAX_TOKENS)
+        return self.message(
+            DecodeTrace, episode_id=obs.episode_id, step=obs.step, ids=r.fast_ids[:n], forced=r.forced[:n],
+            entropy_action=np.nan_to_num(r.entropy_action[:n]), entropy_full=np.nan_to_num(r.entropy_full[:n]),
+            masked_mass=r.masked_mass[:n] if self.engine.constrained else None, window_start=r.window_start,
+            window_width=r.window_width, valid=c.valid, reason=c.reason, spec_version=self.engine.spec_version,
+            prefill_ms=r.prefill_ms, per_token_ms=r.per_token_ms, total_ms=r.total_ms,
+        )
+
+
+def main() -> int:
+    return PolicyService(PolicySettings()).run()

@@ -1,0 +1,59 @@
+"""Policy service settings (env `TOKENSTEER_<FIELD>`, e.g. TOKENSTEER_BACKEND=checkpoint)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from tokensteer_proto.messages import MAX_TOKENS
+from tokensteer_proto.settings import ServiceSettings
+
+
+class PolicySettings(ServiceSettings):
+    """Which model to serve, on what device, and how to decode."""
+
+    backend: Literal["tiny", "checkpoint"] = "tiny"
+    """`tiny`: a randomly initialised tiny π0-FAST built locally (tests, demos); `checkpoint`: a
+    LeRobot-format π0-FAST directory (`checkpoint`, `text_tokenizer`, `fast_tokenizer`)."""
+    checkpoint: Path | None = None
+    """LeRobot checkpoint directory holding config.json + model.safetensors (+ stats)."""
+    text_tokenizer: Path | None = None
+    """Local PaliGemma-compatible text tokenizer directory (default: <checkpoint>/../text_tokenizer)."""
+    fast_tokenizer: Path | None = None
+    """Local FAST processor directory (default: <checkpoint>/../fast_tokenizer)."""
+    stats_file: Path | None = None
+    """Normalisation stats (JSON {"action": {"q01": ...}, "observation.state": {...}}); default: found in the checkpoint."""
+    tiny_dir: Path | None = None
+    """Where the tiny backend writes its checkpoint (default: a temporary directory)."""
+    tiny_seed: int = 0
+    device: str = "auto"
+    """`auto` (CUDA if present, else CPU), `cpu`, `cuda`, `cuda:1`."""
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    layout: Literal["training", "lerobot", "openpi"] = "training"
+    """Where BOS goes (see docs/policy.md); `lerobot` reproduces LeRobot 0.6.1's decode exactly."""
+    constrained: bool = True
+    """Grammar-constrained FAST decoding (every chunk decodes to exactly H x D)."""
+    sampling: Literal["greedy", "sample"] = "greedy"
+    temperature: float = Field(default=1.0, gt=0.0)
+    top_p: float = Field(default=1.0, gt=0.0, le=1.0)
+    seed: int | None = None
+    max_len: int = Field(default=MAX_TOKENS, ge=2, le=MAX_TOKENS)
+    """Most tokens in an action span (end marker included)."""
+    steering_enabled: bool = True
+    window_start: int = Field(default=0, ge=0, le=MAX_TOKENS)
+    window_width: int = Field(default=2, ge=0, le=MAX_TOKENS)
+    spec_version: str | None = None
+    """Spec version announced to other services (default: derived from the model and tokenizer)."""
+    cameras: list[Literal["exterior", "zero", "wrist"]] | None = None
+    """Camera of each image input, in the checkpoint's order (default: exterior, zero, wrist)."""
+
+    @model_validator(mode="after")
+    def _paths(self) -> "PolicySettings":
+        if self.backend == "checkpoint":
+            if self.checkpoint is None:
+                raise ValueError("backend=checkpoint needs TOKENSTEER_CHECKPOINT (a LeRobot π0-FAST directory)")
+            if not (self.checkpoint / "config.json").is_file():
+                raise ValueError(f"checkpoint {self.checkpoint} has no config.json")
+        return self
