@@ -63,8 +63,9 @@ class VelocityLimiter:
     def begin(self, target: np.ndarray, hold: bool) -> np.ndarray:
         """Start a control period toward `target` (rad/s); returns the clipped target."""
         target = np.clip(target, -robot.JOINT_VELOCITY_LIMIT, robot.JOINT_VELOCITY_LIMIT)
-        # Decelerating to a stop finishes within one control period (minus one substep of margin).
-        self._stop_rate = np.maximum(robot.JOINT_ACCELERATION_LIMIT, np.abs(self.v) / (self.control_dt - self.dt)) if hold else robot.JOINT_ACCELERATION_LIMIT
+        # A stop's command ramp ends within half a control period, so the joints (which lag the
+        # command by a few servo time constants) are still by the end of the period.
+        self._stop_rate = np.maximum(robot.JOINT_ACCELERATION_LIMIT, np.abs(self.v) / (self.control_dt / 2 - self.dt)) if hold else robot.JOINT_ACCELERATION_LIMIT
         return target
 
     def step(self, target: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ class Physics:
         self.arm_qpos = np.array([model.joint(j).qposadr[0] for j in NAMES.arm_joints])
         self.arm_dof = np.array([model.joint(j).dofadr[0] for j in NAMES.arm_joints])
         self.arm_act = np.array([model.actuator(a).id for a in NAMES.arm_actuators])
+        self.arm_vel_act = np.array([model.actuator(a).id for a in NAMES.arm_velocity_actuators])
         self.arm_actadr = np.array([model.actuator_actadr[i] for i in self.arm_act])
         self.grip_act = model.actuator(NAMES.gripper_actuator).id
         self.finger_qpos = np.array([model.joint(j).qposadr[0] for j in NAMES.finger_joints])
@@ -79,7 +80,9 @@ class Physics:
         self.last_velocity_cmd = target
         self.data.ctrl[self.grip_act] = FINGER_HALF_STROKE * (1.0 - self.gripper_cmd)
         for _ in range(CONTROL_SUBSTEPS):
-            self.data.ctrl[self.arm_act] = self.limiter.step(target)
+            v = self.limiter.step(target)
+            self.data.ctrl[self.arm_act] = v
+            self.data.ctrl[self.arm_vel_act] = v
             mujoco.mj_step(self.model, self.data)
 
     # -- state ------------------------------------------------------------------------------

@@ -26,6 +26,10 @@ TABLE_TOP = 0.0
 """The robot base sits on the table top at the world origin; z = 0 is the table surface."""
 
 ARM_KP = (4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0)
+ARM_KV = (160.0, 160.0, 120.0, 120.0, 35.0, 35.0, 35.0)
+"""Velocity-loop gains: each joint's servo is kp * (integrated command - q) + kv * (command - qdot)."""
+ARM_DAMPING = (25.0, 25.0, 25.0, 25.0, 6.0, 6.0, 6.0)
+"""Passive joint damping (N m s/rad): damps the coupled joint-1/joint-3 mode so a stop settles in one period."""
 ARM_FORCE = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 FINGER_HALF_STROKE = robot.GRIPPER_STROKE / 2
 PAD_HALF = (0.011, 0.004, 0.0175)
@@ -44,6 +48,7 @@ class SceneNames:
 
     arm_joints: tuple[str, ...] = robot.ARM_JOINTS
     arm_actuators: tuple[str, ...] = tuple(f"act_joint{i}" for i in range(1, 8))
+    arm_velocity_actuators: tuple[str, ...] = tuple(f"vel_joint{i}" for i in range(1, 8))
     gripper_actuator: str = "act_gripper"
     finger_joints: tuple[str, str] = ("finger_left", "finger_right")
     finger_geoms: tuple[str, str] = ("pad_left", "pad_right")
@@ -103,7 +108,7 @@ def _add_arm(spec: mujoco.MjSpec, desc: robot.PandaDescription, mesh_root: Path 
             jnt.range = [float(limit.get("lower")), float(limit.get("upper"))]
             jnt.limited = mujoco.mjtLimited.mjLIMITED_TRUE
             jnt.armature = 0.1
-            jnt.damping = [1.0, 0.0, 0.0]
+            jnt.damping = [ARM_DAMPING[i - 1], 0.0, 0.0]
         if i <= 7:
             short = f"link{i}"
             for k, part in enumerate(visual_parts(desc, short, mesh_root)):
@@ -300,15 +305,24 @@ def build_spec(shadows: bool = False, mesh_root: Path | None = None) -> mujoco.M
     _add_world(spec, shadows)
     flange = _add_arm(spec, robot.panda_description(), mesh_root)
     _add_gripper(spec, flange)
-    for name, jname, kp, force, vmax, lo, hi in zip(
-        NAMES.arm_actuators, NAMES.arm_joints, ARM_KP, ARM_FORCE, robot.JOINT_VELOCITY_LIMIT,
-        robot.JOINT_POSITION_LOWER, robot.JOINT_POSITION_UPPER,
+    for name, vname, jname, kp, kv, force, vmax, lo, hi in zip(
+        NAMES.arm_actuators, NAMES.arm_velocity_actuators, NAMES.arm_joints, ARM_KP, ARM_KV, ARM_FORCE,
+        robot.JOINT_VELOCITY_LIMIT, robot.JOINT_POSITION_LOWER, robot.JOINT_POSITION_UPPER,
     ):
+        vel = spec.add_actuator()
+        vel.name = vname
+        vel.target = jname
+        vel.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        vel.set_to_velocity(kv=kv)
+        vel.ctrlrange = [-float(vmax), float(vmax)]
+        vel.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        vel.forcerange = [-force, force]
+        vel.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act = spec.add_actuator()
         act.name = name
         act.target = jname
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        act.set_to_intvelocity(kp=kp, dampratio=1.0)
+        act.set_to_intvelocity(kp=kp, kv=0.0)
         act.ctrlrange = [-float(vmax), float(vmax)]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.actrange = [float(lo), float(hi)]

@@ -17,9 +17,9 @@ CUBE = (0.0225, 0.0225, 0.0225)
 BAR = (0.045, 0.02, 0.02)
 """Rectangular block half sizes: 9 cm long, 4 cm square section."""
 BOWL_RADIUS, BOWL_HEIGHT = 0.07, 0.05
-BOWL_CENTRE = np.array([0.45, 0.0])
+BOWL_CENTRE = np.array([0.49, 0.0])
 """Under the gripper at HOME_Q."""
-RING = 0.16
+RING = 0.15
 DIRECTIONS = {"forward": (1, 0), "back": (-1, 0), "left": (0, 1), "right": (0, -1)}
 
 

@@ -1,0 +1,67 @@
+"""Contract test over every registered task (dm_control style)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tokensteer_sim.env import SimEnv, run_expert
+from tokensteer_sim.errors import TaskError
+from tokensteer_sim.tasks import make_task, task_names
+
+TASKS = task_names()
+
+
+def test_registry_has_the_papers_tasks() -> None:
+    assert set(TASKS) >= {"block_bowl", "scattered_blocks", "language_blocks", "drawer", "sponge_swap"}
+    with pytest.raises(TaskError, match="registered tasks"):
+        make_task("no_such_task")
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def env(request):
+    with SimEnv(request.param, width=48, height=48) as e:
+        yield e
+
+
+def _object_state(env: SimEnv) -> np.ndarray:
+    return np.concatenate([env.physics.data.qpos, env.physics.data.mocap_pos.ravel()])
+
+
+def test_deterministic_per_seed(env: SimEnv) -> None:
+    env.reset(3)
+    a, instr_a = _object_state(env), env.instruction
+    env.reset(4)
+    b = _object_state(env)
+    env.reset(3)
+    assert np.array_equal(a, _object_state(env)) and env.instruction == instr_a
+    assert not np.array_equal(a, b)
+
+
+def test_observations_finite_and_success_false_at_reset(env: SimEnv) -> None:
+    frame = env.reset(0)
+    assert frame.exterior.shape == frame.wrist.shape == (48, 48, 3) and frame.exterior.dtype == np.uint8
+    assert frame.exterior.std() > 1.0  # not a blank image
+    for arr in (frame.state.q, frame.state.qd, frame.state.ee_pos, frame.state.ee_quat):
+        assert np.all(np.isfinite(arr))
+    assert 0.0 <= frame.state.gripper <= 1.0
+    assert not env.success() and env.progress() == 0.0
+
+
+def test_success_after_scripted_expert(env: SimEnv) -> None:
+    ok, steps = run_expert(env, seed=1)
+    assert ok and env.progress() == 1.0 and steps <= env.task.max_steps
+
+
+def test_bad_instruction_is_a_typed_error(env: SimEnv) -> None:
+    with pytest.raises(TaskError):
+        env.reset(0, instruction="do a backflip")
+
+
+def test_block_bowl_expert_picks_the_requested_block() -> None:
+    with SimEnv("block_bowl", render=False) as env:
+        for direction in ("left", "back"):
+            ok, _ = run_expert(env, seed=2, direction=direction)
+            assert ok and env.info()["picked_direction"] == direction
+        path = np.array(env.task.ee_path)
+        assert path.shape[1] == 3 and len(path) > 10
