@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 from pydantic import Field
 
 from tokensteer_proto.errors import SpecMismatchError, StaleError, TokensteerError
@@ -117,8 +118,9 @@ class KinematicsService(Service):
         except TokensteerError as exc:
             self._failed(exc)
             raise
-        self._intent, self._intent_at = intent, time.monotonic()
-        self._steer(raise_errors=True)
+        previous, self._intent, self._intent_at = self._intent, intent, time.monotonic()
+        if not _same_command(previous, intent):
+            self._steer()  # a new command is steered at once; a repeat only keeps it alive
 
     def tick(self, now: float) -> None:
         if self._spec is None and time.monotonic() >= self._next_spec_try:
@@ -128,9 +130,9 @@ class KinematicsService(Service):
                 self._intent = None
                 self.count("intent_expired")
                 return
-            self._steer(raise_errors=False)
+            self._steer()
 
-    def _steer(self, *, raise_errors: bool) -> None:
+    def _steer(self) -> None:
         intent = self._intent
         assert intent is not None
         try:
@@ -147,9 +149,7 @@ class KinematicsService(Service):
                 episode_id=state.episode_id, model=self._model, limits=self._limits, fit_range=self.settings.fit_range,
             )
         except TokensteerError as exc:
-            self._failed(exc, quiet=not raise_errors)
-            if raise_errors:
-                raise
+            self._failed(exc, quiet=True)
             return
         self.publish(self.keys.steering_tokens, tokens)
         self._last_error = ""
@@ -157,12 +157,18 @@ class KinematicsService(Service):
             self.count("scaled")
 
     def _failed(self, exc: TokensteerError, *, quiet: bool = False) -> None:
-        """Count an error by class; from the periodic path, log only when the error changes."""
+        """Count an error by class; when `quiet` (nobody re-raises it), log it only when it changes."""
         kind = type(exc).__name__
         self.count(kind)
         if quiet and kind != self._last_error:
             self.log.warning("refused", extra={"error": kind, "reason": str(exc)[:300]})
         self._last_error = kind
+
+
+def _same_command(a: DirectionIntent | None, b: DirectionIntent) -> bool:
+    """True if `b` asks for the same motion as `a` (a re-sent intent)."""
+    return (a is not None and a.direction == b.direction and a.magnitude == b.magnitude
+            and a.vector is not None and b.vector is not None and bool(np.array_equal(a.vector, b.vector)))
 
 
 def main() -> int:
