@@ -153,7 +153,7 @@ class KinematicsService(Service):
             return
         self.publish(self.keys.steering_tokens, tokens)
         self._last_error = ""
-        if tokens.speed_scale < 1.0:
+        if tokens.speed_scale < 0.999:
             self.count("scaled")
 
     def _failed(self, exc: TokensteerError, *, quiet: bool = False) -> None:
