@@ -1,0 +1,228 @@
+"""The intent service: plugins in, filtered DirectionIntent out.
+
+Each plugin runs `samples()` in a thread of its own that only puts what it yields on a queue
+(with back-pressure: a fast replay waits instead of losing samples). The service thread drains
+the queue at `poll_hz`, validates each sample (`IntentError` -> counted, logged, skipped), publishes
+it on `keys.intent_raw(source)`, feeds the filter and publishes `DirectionIntent` on
+`keys.intent_direction` at a steady rate while active and once (then at `idle_rate_hz`) on release.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from importlib.metadata import EntryPoint
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from tokensteer_proto.errors import IntentError
+from tokensteer_proto.messages import DirectionIntent, Message, RawIntentSample
+from tokensteer_proto.runtime import Inbox, Service
+from tokensteer_proto.settings import ServiceSettings
+
+from .errors import PluginError
+from .filtering import FilterSettings
+from .loader import Loaded, load
+from .pipeline import Decision, IntentPipeline, OutputSettings
+from .plugin import PluginContext
+from .samples import SampleValidator
+
+
+class IntentSettings(ServiceSettings):
+    """Settings of the intent service (env `TOKENSTEER_<FIELD>`, nested with `__`)."""
+
+    intent_plugins: str = "keyboard"
+    """Which plugins run: entry-point names, comma-separated, or `all` / `none`
+    (env `TOKENSTEER_INTENT_PLUGINS`)."""
+    plugin_options: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    """Per-plugin options: `TOKENSTEER_PLUGIN_OPTIONS__NEURAL_REPLAY__PATH=rec.npz`, or JSON
+    `TOKENSTEER_PLUGIN_OPTIONS='{"neural_replay": {"path": "rec.npz"}}'`."""
+    filter: FilterSettings = Field(default_factory=FilterSettings)
+    """Kalman filter and gate (`TOKENSTEER_FILTER__DWELL_S=0.2`, ...)."""
+    output: OutputSettings = Field(default_factory=OutputSettings)
+    """Publishing rates (`TOKENSTEER_OUTPUT__RATE_HZ=20`, ...)."""
+    poll_hz: float = Field(default=200.0, gt=0.0, le=2000.0)
+    """How often the service thread drains the plugin queue (bounds the added latency: 1/poll_hz)."""
+    queue_size: int = Field(default=1024, ge=1, le=1_000_000)
+    """Samples waiting for the service thread; a full queue makes plugins wait."""
+    publish_raw: bool = True
+    """Publish every accepted raw sample on `intent_raw(source)` (for recording and debugging)."""
+
+
+@dataclass(frozen=True)
+class _Crashed:
+    error: BaseException
+
+
+_ENDED = object()
+
+
+class _InboxView:
+    """A plugin's read-only view of one subscription (decoded on the plugin's thread)."""
+
+    def __init__(self, inbox: Inbox[Any]) -> None:
+        self._inbox = inbox
+
+    def get(self) -> Any:
+        return self._inbox.latest()
+
+    def age(self) -> float:
+        return self._inbox.age()
+
+
+class IntentService(Service):
+    """Runs the chosen intent plugins and publishes their filtered intent."""
+
+    name = "intent"
+    settings: IntentSettings
+
+    def __init__(self, settings: IntentSettings, entry_points: list[EntryPoint] | None = None) -> None:
+        super().__init__(settings)
+        self.tick_hz = settings.poll_hz  # the base class reads this per instance
+        self._eps = entry_points
+        self._queue: queue.Queue[tuple[str, object, float]] = queue.Queue(settings.queue_size)
+        self._validator = SampleValidator()
+        self.pipeline = IntentPipeline(settings.filter, settings.output)
+        self.plugins: dict[str, Loaded] = {}
+        self.failed: dict[str, str] = {}
+        self._contexts: dict[str, PluginContext] = {}
+        self._threads: dict[str, threading.Thread] = {}
+        self._health_pending = True
+
+    # ----- lifecycle ------------------------------------------------------------------------
+    def setup(self) -> None:
+        loaded, failures = load(self.settings.intent_plugins, self.settings.plugin_options, self._eps)
+        for failure in failures:
+            self._plugin_failed(failure)
+        for item in loaded:
+            ctx = PluginContext(item.name, self.settings.plugin_options.get(item.name, {}), self.keys, self.log,
+                                subscriber=self._plugin_subscribe)
+            try:
+                item.plugin.start(ctx)
+            except Exception as exc:
+                err = exc if isinstance(exc, PluginError) else PluginError(item.name, f"start failed: {type(exc).__name__}: {exc}")
+                self._plugin_failed(err)
+                self._safe_close(item)
+                continue
+            self.plugins[item.name], self._contexts[item.name] = item, ctx
+            thread = threading.Thread(target=self._pump, args=(item, ctx), name=f"plugin-{item.name}", daemon=True)
+            self._threads[item.name] = thread
+            thread.start()
+            self.log.info("plugin started", extra={"plugin": item.name, "origin": item.origin})
+        self._update_health()
+
+    def teardown(self) -> None:
+        for name, item in self.plugins.items():
+            self._contexts[name].stop.set()
+            self._safe_close(item)
+        for thread in self._threads.values():
+            thread.join(timeout=1.0)
+        if self.pipeline.owner is not None:
+            self.publish(self.keys.intent_direction, self.message(
+                DirectionIntent, active=False, source=self.pipeline.owner))
+            self.count("directions_out")
+
+    # ----- plugin threads -------------------------------------------------------------------
+    def _plugin_subscribe(self, key: str, model: type[Message]) -> _InboxView:
+        return _InboxView(self.subscribe(key, model))
+
+    def _pump(self, item: Loaded, ctx: PluginContext) -> None:
+        """Plugin thread: iterate the plugin, enqueue only."""
+        try:
+            for sample in item.plugin.samples():
+                if not self._enqueue(item.name, sample, ctx):
+                    return
+        except Exception as exc:
+            self._enqueue(item.name, _Crashed(exc), ctx)
+        finally:
+            self._enqueue(item.name, _ENDED, ctx)
+
+    def _enqueue(self, name: str, obj: object, ctx: PluginContext) -> bool:
+        while not ctx.stop.is_set():
+            try:
+                self._queue.put((name, obj, time.time()), timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    # ----- service thread -------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        if self._health_pending:  # the base class marks itself ok after setup(); say what failed
+            self._health_pending = False
+            self._update_health()
+        while True:
+            try:
+                name, obj, received = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            self._handle(name, obj, received)
+        self._send(self.pipeline.poll(time.time()))
+
+    def _handle(self, name: str, obj: object, received: float) -> None:
+        if obj is _ENDED:
+            self.log.info("plugin finished", extra={"plugin": name})
+            self._threads.pop(name, None)
+            self._update_health()
+            return
+        if isinstance(obj, _Crashed):
+            exc = obj.error
+            self._plugin_failed(PluginError(name, f"samples() raised {type(exc).__name__}: {exc}"), exc)
+            return
+        try:
+            raw = self._validator.check(obj, name, self._make_raw)
+        except IntentError as exc:
+            self.count("rejected")
+            self.count("rejected_intent")
+            self.log.warning("rejected", extra={"plugin": name, "error": "IntentError", "reason": str(exc)[:300]})
+            return
+        self.count("samples_in")
+        if self.settings.publish_raw:
+            self.publish(self.keys.intent_raw(name), raw)
+        self._send(self.pipeline.feed(raw, received))
+
+    def _make_raw(self, **fields: Any) -> RawIntentSample:
+        return self.message(RawIntentSample, **fields)
+
+    def _send(self, decision: Decision | None) -> None:
+        if decision is None:
+            return
+        s = decision.state
+        msg = self.message(
+            DirectionIntent, active=s.active, source=decision.source, direction=s.direction,
+            vector=None if s.vector is None else np.asarray(s.vector), magnitude=s.magnitude, confidence=s.confidence,
+        )
+        self.publish(self.keys.intent_direction, msg)
+        self.count("directions_out")
+        if decision.changed:
+            self.log.info("direction", extra={"active": s.active, "direction": s.direction, "source": decision.source,
+                                              "reason": s.reason, "confidence": round(s.confidence, 3)})
+
+    # ----- failures -------------------------------------------------------------------------
+    def _plugin_failed(self, err: PluginError, exc: BaseException | None = None) -> None:
+        self.failed[err.plugin] = str(err)
+        self.count("rejected")
+        self.count("plugin_errors")
+        self.log.error("plugin skipped", extra={"plugin": err.plugin, "error": type(exc or err).__name__, "reason": str(err)[:300]})
+        self._update_health()
+
+    def _safe_close(self, item: Loaded) -> None:
+        try:
+            item.plugin.close()
+        except Exception as exc:
+            self.log.warning("plugin close failed", extra={"plugin": item.name, "reason": f"{type(exc).__name__}: {exc}"})
+
+    def _update_health(self) -> None:
+        running = sorted(self._threads)
+        detail = f"running: {', '.join(running) or 'none'}"
+        if self.failed:
+            detail += f"; failed: {', '.join(sorted(self.failed))}"
+        self.set_health("degraded" if self.failed else "ok", detail)
+
+
+def main() -> int:
+    return IntentService(IntentSettings()).run()

@@ -1,0 +1,201 @@
+"""The intent service in-process over real Zenoh (loopback, private namespace), with inline plugins."""
+
+from __future__ import annotations
+
+import queue
+import textwrap
+import time
+from importlib.metadata import EntryPoint
+
+import numpy as np
+import pytest
+import zenoh
+
+from tokensteer_intent.plugin import ENTRY_POINT_GROUP
+from tokensteer_intent.service import IntentService, IntentSettings
+from tokensteer_proto import codec
+from tokensteer_proto.messages import DirectionIntent, RawIntentSample
+from tokensteer_proto.settings import ZenohSettings
+from tokensteer_proto.testing import unique_namespace
+
+MODULE = textwrap.dedent('''
+    import queue
+    from tokensteer_intent.plugin import IntentInput
+
+    FEED = queue.Queue()
+
+    class Feeder:
+        """Yields whatever the test puts in FEED; None ends it; an exception instance is raised."""
+        def __init__(self, options):
+            self.closed = False
+        def start(self, context):
+            pass
+        def samples(self):
+            while not self.closed:
+                try:
+                    item = FEED.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                if item is None:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        def close(self):
+            self.closed = True
+
+    class RefusesToStart:
+        """Cannot start."""
+        def __init__(self, options):
+            pass
+        def start(self, context):
+            raise OSError("no device")
+        def samples(self):
+            return iter(())
+        def close(self):
+            pass
+''')
+
+
+@pytest.fixture
+def feed(tmp_path, monkeypatch):
+    (tmp_path / "svc_inline_plugins.py").write_text(MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import importlib
+
+    mod = importlib.import_module("svc_inline_plugins")
+    eps = [EntryPoint(name=n, value=v, group=ENTRY_POINT_GROUP) for n, v in [
+        ("feeder", "svc_inline_plugins:Feeder"), ("refuser", "svc_inline_plugins:RefusesToStart")]]
+    return mod.FEED, eps
+
+
+def _settings(ns: str, plugins: str, **kw) -> IntentSettings:
+    return IntentSettings(namespace=ns, instance="t1", intent_plugins=plugins,
+                          zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), **kw)
+
+
+class Listener:
+    def __init__(self, svc: IntentService) -> None:
+        self.session = zenoh.open(ZenohSettings(connect=svc.listen_locators()).to_config())
+        self.directions: queue.Queue[tuple[float, DirectionIntent]] = queue.Queue()
+        self.raw: queue.Queue[RawIntentSample] = queue.Queue()
+        self._subs = [
+            self.session.declare_subscriber(svc.keys.intent_direction, lambda s: self.directions.put(
+                (time.time(), codec.decode(s.payload.to_bytes(), DirectionIntent)))),
+            self.session.declare_subscriber(svc.keys.intent_raw(), lambda s: self.raw.put(
+                codec.decode(s.payload.to_bytes(), RawIntentSample))),
+        ]
+        time.sleep(0.3)  # let the subscriptions propagate
+
+    def next_active(self, timeout=3.0, direction=None) -> DirectionIntent:
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            _, msg = self.directions.get(timeout=max(0.01, deadline - time.time()))
+            if msg.active and (direction is None or msg.direction == direction):
+                return msg
+        raise TimeoutError
+
+    def next_released(self, timeout=3.0) -> DirectionIntent:
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            _, msg = self.directions.get(timeout=max(0.01, deadline - time.time()))
+            if not msg.active:
+                return msg
+        raise TimeoutError
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def _wait(cond, timeout=3.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_bad_input_is_rejected_and_the_service_keeps_running(feed):
+    from tokensteer_intent.plugin import IntentInput
+
+    q, eps = feed
+    with IntentService(_settings(unique_namespace(), "feeder,refuser,absent"), eps) as svc:
+        listener = Listener(svc)
+        try:
+            assert set(svc.failed) == {"refuser", "absent"} and "no device" in svc.failed["refuser"]
+            now = time.time()
+            q.put(IntentInput.discrete("left", stamp=now))
+            msg = listener.next_active(direction="left")
+            assert msg.source == "feeder" and msg.vector.tolist() == [0.0, 1.0, 0.0] and msg.magnitude == 0.5
+            raw = listener.raw.get(timeout=2)
+            assert raw.source == "feeder" and raw.direction == "left" and raw.source_stamp == now
+            for bad in [IntentInput.continuous([float("nan"), 0.0, 0.0], stamp=now + 0.1),
+                        IntentInput.discrete("sideways", stamp=now + 0.1),
+                        IntentInput.discrete("up", stamp=now - 5.0),
+                        "not a sample"]:
+                q.put(bad)
+            q.put(IntentInput.discrete("up", stamp=now + 0.2))
+            assert listener.next_active(direction="up").source == "feeder"
+            assert _wait(lambda: svc.counters.snapshot().get("rejected_intent", 0) == 4)
+            q.put(IntentInput.release(stamp=now + 0.3))
+            assert listener.next_released().source == "feeder"
+            c = svc.counters.snapshot()
+            assert c["samples_in"] == 3 and c["plugin_errors"] == 2 and c["rejected"] == 6
+            assert c["directions_out"] >= 3
+        finally:
+            listener.close()
+
+
+def test_a_raising_plugin_is_reported_and_the_service_survives(feed):
+    from tokensteer_intent.plugin import IntentInput
+
+    q, eps = feed
+    with IntentService(_settings(unique_namespace(), "feeder"), eps) as svc:
+        q.put(IntentInput.discrete("down"))
+        q.put(RuntimeError("sensor unplugged"))
+        assert _wait(lambda: "feeder" in svc.failed)
+        assert "sensor unplugged" in svc.failed["feeder"]
+        assert svc._thread.is_alive()
+        assert svc.counters.snapshot()["samples_in"] == 1
+
+
+def test_steady_rate_while_active_and_release_on_timeout(feed):
+    from tokensteer_intent.plugin import IntentInput
+
+    q, eps = feed
+    settings = _settings(unique_namespace(), "feeder", output={"rate_hz": 20.0, "idle_rate_hz": 0.0},
+                         filter={"timeout_s": 0.4})
+    with IntentService(settings, eps) as svc:
+        listener = Listener(svc)
+        try:
+            q.put(IntentInput.discrete("back"))
+            listener.next_active(direction="back")
+            t0 = time.time()
+            got = []
+            while time.time() - t0 < 1.0:
+                try:
+                    got.append(listener.directions.get(timeout=0.1))
+                except queue.Empty:
+                    pass
+            active = [t for t, m in got if m.active]
+            released = [t for t, m in got if not m.active]
+            assert 5 <= len(active) <= 10            # ~20 Hz until the 0.4 s timeout
+            assert len(released) == 1 and 0.3 < released[0] - t0 < 0.55
+            assert np.all(np.diff(active) > 0.03)
+        finally:
+            listener.close()
+
+
+def test_settings_from_the_environment(monkeypatch):
+    monkeypatch.setenv("TOKENSTEER_INTENT_PLUGINS", "neural_replay,keyboard")
+    monkeypatch.setenv("TOKENSTEER_PLUGIN_OPTIONS__NEURAL_REPLAY__PATH", "/tmp/rec.npz")
+    monkeypatch.setenv("TOKENSTEER_FILTER__DWELL_S", "0.3")
+    monkeypatch.setenv("TOKENSTEER_OUTPUT__RATE_HZ", "10")
+    s = IntentSettings()
+    assert s.intent_plugins == "neural_replay,keyboard"
+    assert s.plugin_options == {"neural_replay": {"path": "/tmp/rec.npz"}}
+    assert s.filter.dwell_s == 0.3 and s.output.rate_hz == 10
+    monkeypatch.setenv("TOKENSTEER_FILTER__ON_CONFIDENCE", "0.1")
+    with pytest.raises(ValueError, match="off_confidence"):
+        IntentSettings()
