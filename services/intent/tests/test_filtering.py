@@ -111,12 +111,15 @@ def test_pipeline_rate_release_and_ownership():
     d = pipe.feed(raw("discrete", 1.0, source="kb", direction="left"), 1.0)
     assert d.changed and d.state.direction == "left" and d.source == "kb"
     assert pipe.poll(1.05) is None
-    assert pipe.poll(1.1).state.direction == "left"  # steady 10 Hz
+    assert pipe.poll(1.1) is None  # between samples: re-send only after 1.5 periods of quiet
+    assert pipe.poll(1.16).state.direction == "left"
+    assert pipe.feed(raw("discrete", 1.2, source="kb", direction="left"), 1.2) is None
+    assert pipe.feed(raw("discrete", 1.27, source="kb", direction="left"), 1.27).state.direction == "left"  # rides on samples
     # another source cannot take over while kb is active
-    assert pipe.feed(raw("discrete", 1.12, source="bci", direction="up"), 1.12) is None
-    d = pipe.feed(raw("release", 1.15, source="kb"), 1.15)
+    assert pipe.feed(raw("discrete", 1.28, source="bci", direction="up"), 1.28) is None
+    d = pipe.feed(raw("release", 1.3, source="kb"), 1.3)
     assert d.changed and d.source == "bci" and d.state.direction == "up"
-    d = pipe.poll(1.7)  # bci timed out (last at 1.12)
+    d = pipe.poll(1.79)  # bci timed out (last at 1.28)
     assert d.changed and not d.state.active
     assert pipe.poll(2.0) is None
-    assert pipe.poll(2.71) is not None  # idle re-send at 1 Hz
+    assert pipe.poll(2.8) is not None  # idle re-send at 1 Hz

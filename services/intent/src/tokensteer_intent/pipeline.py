@@ -4,6 +4,7 @@ Each source has its own `DirectionGate`. The first source to become active owns 
 it releases (or times out); then the most recently activated other active source takes over, if
 any. While a direction is active it is re-sent every `1/rate_hz` s (and at once on any change);
 a release is sent once at once, then re-sent every `1/idle_rate_hz` s so late joiners learn it.
+Re-sends ride on arriving samples when there are any (see `poll`).
 """
 
 from __future__ import annotations
@@ -59,10 +60,14 @@ class IntentPipeline:
         state = gate.feed(sample, now)
         if state.active and not was:
             self._activated_at[sample.source] = now
-        return self.poll(now)
+        return self.poll(now, sample=True)
 
-    def poll(self, now: float) -> Decision | None:
-        """Apply timeouts and the steady rate; returns a message to send now, if any."""
+    def poll(self, now: float, sample: bool = False) -> Decision | None:
+        """Apply timeouts and the steady rate; returns a message to send now, if any.
+
+        While samples stream in (`sample=True` from `feed`), re-sends ride on them, so each message
+        carries the newest sample's effect; a poll between samples re-sends only when the owner has
+        been quiet for half a period more (sparse sources, e.g. a held key between repeats)."""
         for gate in self.gates.values():
             gate.check(now)
         owner = self._choose()
@@ -74,6 +79,8 @@ class IntentPipeline:
         key = (state.active, state.direction, state.vector, owner) if state.active else (False,)
         changed = key != self._last_sent
         period = 1.0 / self.out.rate_hz if state.active else (1.0 / self.out.idle_rate_hz if self.out.idle_rate_hz else None)
+        if period is not None and state.active and not sample:
+            period *= 1.5
         due = changed or (period is not None and now - self._last_sent_at >= period)
         if not due:
             return None
