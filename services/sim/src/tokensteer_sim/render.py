@@ -35,7 +35,14 @@ class Cameras:
         return self.render(data, NAMES.exterior_camera), self.render(data, NAMES.wrist_camera)
 
     def close(self) -> None:
-        self._renderer.close()
+        """Free the GL context. A context is bound to the thread that made it; from another thread
+        (e.g. a service closed from the main thread) we leave it to process exit instead."""
+        try:
+            self._renderer.close()
+        except Exception:
+            for attr in ("_gl_context", "_mjr_context"):  # keep the renderer's __del__ from retrying
+                if hasattr(self._renderer, attr):
+                    setattr(self._renderer, attr, None)
 
     def __enter__(self) -> "Cameras":
         return self

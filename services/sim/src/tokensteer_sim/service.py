@@ -1,0 +1,298 @@
+"""The sim service: plays the DROID robot over Zenoh.
+
+Each cycle it publishes an Observation, queries `policy/infer` for an ActionChunk with a deadline,
+executes the first N actions open loop at 15 Hz, and repeats until success, timeout or stop. With
+no valid fresh chunk (late, missing, invalid, or failing the action checks) the arm holds: zero
+joint velocity, gripper as it was. A chunk is never executed twice and a late reply is dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tokensteer_proto import codec
+from tokensteer_proto.errors import DecodeError, TokensteerError
+from tokensteer_proto.messages import ActionChunk, EpisodeCommand, EpisodeEvent, Observation, RobotState
+from tokensteer_proto.runtime import Service
+
+from .control import check_chunk
+from .env import SimEnv
+from .errors import EpisodeError
+from .recorder import EpisodeRecorder, StepRecord, clean_incomplete
+from .settings import SimSettings
+
+CONTROL_PERIOD = 1.0 / 15.0
+
+
+@dataclass
+class Pending:
+    """The chunk request in flight."""
+
+    token: int
+    step: int
+    sent: float
+    deadline: float
+    exterior: np.ndarray
+    wrist: np.ndarray
+
+
+@dataclass
+class Episode:
+    episode_id: str
+    task: str
+    seed: int
+    instruction: str
+    max_steps: int
+    recorder: EpisodeRecorder | None = None
+    actions: collections.deque = field(default_factory=collections.deque)
+    chunk: ActionChunk | None = None
+    chunk_step: int = 0
+    pending: Pending | None = None
+    next_step_at: float = 0.0
+    holding: bool = False
+    holds: int = 0
+    chunks: int = 0
+    first_images: tuple[np.ndarray, np.ndarray] | None = None
+    """The images the current chunk was computed from: the recorded observation of its first step."""
+
+
+class SimService(Service):
+    name = "sim"
+    settings: SimSettings
+
+    def __init__(self, settings: SimSettings) -> None:
+        super().__init__(settings)
+        self.tick_hz = settings.tick_hz
+        self.env: SimEnv | None = None
+        self.episode: Episode | None = None
+        self._replies: collections.deque[tuple[int, bytes | None, str | None]] = collections.deque(maxlen=64)
+        self._token = 0
+        self._episodes = 0
+
+    # ----- lifecycle ------------------------------------------------------------------------
+    def setup(self) -> None:
+        if self.settings.record:
+            self.settings.record_root.mkdir(parents=True, exist_ok=True)
+            removed = clean_incomplete(self.settings.record_root)
+            if removed:
+                self.log.warning("removed incomplete episodes", extra={"count": removed})
+            import logging
+
+            logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+            import lerobot.datasets.lerobot_dataset  # noqa: F401  (slow import, done before serving)
+        self.serve(self.keys.sim_episode, EpisodeCommand, self.on_command)
+
+    def teardown(self) -> None:
+        if self.episode is not None:
+            self._end("stopped", {"reason": "service stopping"})
+        if self.env is not None:
+            self.env.close()
+
+    # ----- episode control ------------------------------------------------------------------
+    def on_command(self, cmd: EpisodeCommand) -> EpisodeEvent:
+        if cmd.action == "start":
+            return self._start(cmd)
+        if cmd.action == "stop":
+            if self.episode is None:
+                return self.message(EpisodeEvent, episode_id="none", kind="stopped", detail={"idle": True})
+            return self._end("stopped", {"reason": "stop command"})
+        # reset: end any episode and put the scene back to (task, seed) without running the loop
+        if self.episode is not None:
+            self._end("stopped", {"reason": "reset command"})
+        task = cmd.task or (self.env.task.name if self.env else None)
+        if task is None:
+            raise EpisodeError("reset needs a task when no task has been loaded")
+        env = self._env_for(task)
+        env.reset(cmd.seed, cmd.instruction)
+        self._publish_state(None)
+        return self.message(EpisodeEvent, episode_id="none", kind="stopped", task=task, seed=cmd.seed,
+                            instruction=env.instruction, detail={"reset": True})
+
+    def _env_for(self, task: str) -> SimEnv:
+        if self.env is None or self.env.task.name != task:
+            if self.env is not None:
+                self.env.close()
+            self.env = None
+            self.env = SimEnv(task, self.settings.width, self.settings.height, render=True, shadows=self.settings.shadows)
+        return self.env
+
+    def _start(self, cmd: EpisodeCommand) -> EpisodeEvent:
+        if self.episode is not None:
+            self._end("stopped", {"reason": "a new episode was started"})
+        env = self._env_for(cmd.task)
+        env.reset(cmd.seed, cmd.instruction)  # TaskError (bad instruction) -> error reply, nothing starts
+        self._episodes += 1
+        episode_id = f"{cmd.task}-s{cmd.seed}-{int(time.time())}-{self._episodes}"[:64]
+        recorder = None
+        if self.settings.record:
+            recorder = EpisodeRecorder(self.settings.record_root, episode_id, 15, self.settings.width, self.settings.height)
+        self.episode = Episode(episode_id, cmd.task, cmd.seed, env.instruction, cmd.max_steps or self.settings.max_steps,
+                               recorder=recorder, next_step_at=time.monotonic() + CONTROL_PERIOD)
+        event = self._event("started")
+        self.publish(self.keys.sim_events, event)
+        self._publish_state(self.episode)
+        return event
+
+    def _event(self, kind: str, detail: dict[str, Any] | None = None) -> EpisodeEvent:
+        ep = self.episode
+        assert ep is not None and self.env is not None
+        return self.message(EpisodeEvent, episode_id=ep.episode_id, kind=kind, task=ep.task, seed=ep.seed,
+                            instruction=ep.instruction, step=self.env.step_count, detail=detail or {})
+
+    def _end(self, kind: str, detail: dict[str, Any] | None = None) -> EpisodeEvent:
+        ep = self.episode
+        assert ep is not None and self.env is not None
+        info = {k: v for k, v in self.env.info().items() if isinstance(v, (int, float, str, bool)) or v is None}
+        detail = {**(detail or {}), **info, "success": self.env.success(), "progress": self.env.progress(),
+                  "holds": ep.holds, "chunks": ep.chunks}
+        event = self._event(kind, detail)
+        self.publish(self.keys.sim_events, event)
+        self.episode = None
+        if ep.recorder is not None:
+            try:
+                path = ep.recorder.finish()
+                if path is not None:
+                    self.publish(self.keys.sim_events, self.message(
+                        EpisodeEvent, episode_id=ep.episode_id, kind="recorded", task=ep.task, seed=ep.seed,
+                        step=self.env.step_count, detail={"path": str(path)[:200], "frames": ep.recorder.frames}))
+            except Exception as exc:
+                ep.recorder.abort()
+                self.log.exception("recording failed")
+                self.publish(self.keys.sim_events, self.message(
+                    EpisodeEvent, episode_id=ep.episode_id, kind="error", detail={"reason": f"recording failed: {exc}"[:200]}))
+        return event
+
+    # ----- the robot loop -------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        ep = self.episode
+        if ep is None or self.env is None:
+            return
+        self._collect_replies(ep)
+        mono = time.monotonic()
+        if ep.pending is not None and mono > ep.pending.deadline:
+            self._watchdog(ep, "no valid chunk by the deadline")
+            ep.pending = None
+        if not ep.actions and ep.pending is None and self.episode is ep:
+            self._request_chunk(ep)
+            return
+        if self.settings.real_time:
+            if mono < ep.next_step_at:
+                return
+            ep.next_step_at = max(ep.next_step_at + CONTROL_PERIOD, mono - CONTROL_PERIOD)
+            self._control_step(ep, ep.actions.popleft() if ep.actions else None)
+        else:
+            # as fast as possible: run the chunk's actions now; while waiting for a chunk, time stands still
+            while ep.actions and self.episode is ep:
+                self._control_step(ep, ep.actions.popleft())
+
+    def _request_chunk(self, ep: Episode) -> None:
+        env = self.env
+        assert env is not None
+        ext, wrist = env.cameras.both(env.physics.data)
+        state = env.physics.arm_state()
+        obs = self.message(Observation, episode_id=ep.episode_id, step=env.step_count, exterior_image=ext, wrist_image=wrist,
+                           joint_position=state.q, gripper_position=state.gripper, instruction=ep.instruction)
+        self._token += 1
+        token = self._token
+        sent = time.monotonic()
+        ep.pending = Pending(token, env.step_count, sent, sent + self.settings.chunk_timeout_s, ext, wrist)
+        replies = self._replies
+
+        def on_reply(reply: Any) -> None:  # zenoh thread: enqueue only
+            try:
+                if reply.ok is not None:
+                    replies.append((token, reply.ok.payload.to_bytes(), None))
+                else:
+                    replies.append((token, None, reply.err.payload.to_bytes().decode("utf-8", "replace")))
+            except Exception:
+                pass
+
+        self.session.get(self.keys.policy_infer, on_reply, payload=codec.encode(obs), timeout=self.settings.chunk_timeout_s)
+        self.count("queries")
+
+    def _collect_replies(self, ep: Episode) -> None:
+        while self._replies:
+            token, payload, error = self._replies.popleft()
+            pending = ep.pending
+            if pending is None or token != pending.token or time.monotonic() > pending.deadline:
+                self.count("stale_chunks")
+                continue
+            ep.pending = None
+            try:
+                if error is not None:
+                    raise DecodeError(f"policy error reply: {error[:200]}")
+                chunk = codec.decode(payload, ActionChunk)
+                if chunk.episode_id != ep.episode_id or chunk.step != pending.step:
+                    raise DecodeError(f"chunk answers {chunk.episode_id}@{chunk.step}, not {ep.episode_id}@{pending.step}")
+                if not chunk.valid:
+                    raise DecodeError(f"policy marked the chunk invalid: {chunk.reason}")
+                actions = check_chunk(chunk.actions)
+            except TokensteerError as exc:
+                self.count("invalid_chunks")
+                self._watchdog(ep, str(exc))
+                continue
+            if ep.holding:
+                self.publish(self.keys.sim_events, self._event("resumed", {"holds": ep.holds}))
+            ep.holding = False
+            ep.chunk, ep.chunk_step, ep.chunks = chunk, 0, ep.chunks + 1
+            ep.actions = collections.deque(actions[: self.settings.execute_steps])
+            ep.first_images = (pending.exterior, pending.wrist)
+            self.count("chunks")
+
+    def _watchdog(self, ep: Episode, reason: str) -> None:
+        """No valid fresh chunk: hold the arm for one control period (never replay the last chunk)."""
+        ep.actions.clear()
+        ep.chunk = None
+        ep.holds += 1
+        self.count("holds")
+        if not ep.holding:
+            self.publish(self.keys.sim_events, self._event("hold", {"reason": reason[:200], "deadline_wall": time.time()}))
+        ep.holding = True
+        if not self.settings.real_time:
+            self._control_step(ep, None)
+
+    def _control_step(self, ep: Episode, action: np.ndarray | None) -> None:
+        env = self.env
+        assert env is not None
+        before = env.physics.arm_state()
+        hold = action is None
+        if ep.recorder is not None:
+            if ep.first_images is not None and not hold and ep.chunk_step == 0:
+                ext, wrist = ep.first_images
+            else:
+                ext, wrist = env.cameras.both(env.physics.data)
+            ep.first_images = None
+        env.step(action, hold=hold)
+        executed = np.r_[env.physics.last_velocity_cmd, env.physics.gripper_cmd]
+        chunk = ep.chunk
+        if ep.recorder is not None:
+            ep.recorder.add(StepRecord(
+                exterior=ext, wrist=wrist, q=before.q, gripper=before.gripper, qd=before.qd,
+                ee_pose=np.r_[before.ee_pos, before.ee_quat], action=executed if hold else np.asarray(action), hold=hold,
+                chunk_step=-1 if hold else ep.chunk_step, steered=bool(chunk and chunk.steered),
+                window_start=chunk.window_start if chunk else 0, window_width=chunk.window_width if chunk else 0,
+                direction=chunk.direction if chunk else None, progress=env.progress(),
+            ), ep.instruction)
+        if not hold:
+            ep.chunk_step += 1
+        self._publish_state(ep, holding=hold)
+        if self.settings.stop_on_success and env.success():
+            self._end("success")
+        elif env.step_count >= ep.max_steps:
+            self._end("timeout")
+
+    def _publish_state(self, ep: Episode | None, holding: bool = False) -> None:
+        env = self.env
+        assert env is not None
+        s = env.physics.arm_state()
+        self.publish(self.keys.robot_state, self.message(
+            RobotState, episode_id=ep.episode_id if ep else None, step=env.step_count, joint_position=s.q, joint_velocity=s.qd,
+            gripper_position=s.gripper, ee_position=s.ee_pos, ee_quat=s.ee_quat, progress=env.progress(), holding=holding))
+
+
+def main() -> int:
+    return SimService(SimSettings()).run()

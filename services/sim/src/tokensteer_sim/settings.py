@@ -1,0 +1,41 @@
+"""Typed settings of the sim service (env `TOKENSTEER_<FIELD>`, e.g. `TOKENSTEER_REAL_TIME=false`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, model_validator
+from tokensteer_proto.settings import ServiceSettings
+
+
+class SimSettings(ServiceSettings):
+    """Settings of the sim service."""
+
+    width: int = Field(default=224, ge=8, le=512)
+    """Camera image width (pixels); 224 for pi0-FAST, smaller for the embedded policy."""
+    height: int = Field(default=224, ge=8, le=512)
+    """Camera image height (pixels)."""
+    shadows: bool = False
+    """Render shadows (costs ~40 ms a frame on CPU)."""
+    real_time: bool = True
+    """True: 15 Hz on the wall clock, like the robot. False: as fast as possible (the policy's latency costs no sim time)."""
+    execute_steps: int = Field(default=8, ge=1, le=64)
+    """Actions of each chunk executed open loop before the next query (DROID: 8 of 10)."""
+    chunk_timeout_s: float = Field(default=0.5, gt=0.0, le=30.0)
+    """Deadline for the policy's chunk, from when the observation is sent; past it the arm holds."""
+    max_steps: int = Field(default=600, ge=1, le=100_000)
+    """Episode timeout in control steps when the start command does not set one (DROID: 600)."""
+    record: bool = False
+    """Write every episode as a LeRobotDataset under `record_root`."""
+    record_root: Path = Path("recordings")
+    """Where recorded episodes go: `<record_root>/<episode_id>/`."""
+    stop_on_success: bool = True
+    """End the episode as soon as the task's success detector fires."""
+    tick_hz: float = Field(default=200.0, ge=20.0, le=2000.0)
+    """How often the robot loop checks its schedule, replies and deadlines."""
+
+    @model_validator(mode="after")
+    def _check(self) -> "SimSettings":
+        if self.record and self.record_root.exists() and not self.record_root.is_dir():
+            raise ValueError(f"record_root {self.record_root} is not a directory")
+        return self

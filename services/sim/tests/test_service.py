@@ -1,0 +1,143 @@
+"""The robot loop over real Zenoh sessions (in one process): chunks, the watchdog, episode control."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from tokensteer_proto import codec
+from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent, RobotState
+from tokensteer_proto.settings import ServiceSettings, ZenohSettings
+
+from tokensteer_sim.service import SimService
+from tokensteer_sim.settings import SimSettings
+
+from .fakes import FakePolicy, constant_chunk
+
+_ns = itertools.count()
+
+
+class Client:
+    """The test's own Zenoh session: sends commands, collects states and events."""
+
+    def __init__(self, keys, locators: list[str]) -> None:
+        self.keys = keys
+        self.session = zenoh.open(ZenohSettings(connect=locators).to_config())
+        self.states: list[RobotState] = []
+        self.events: list[EpisodeEvent] = []
+        self._subs = [
+            self.session.declare_subscriber(keys.robot_state, lambda s: self.states.append(codec.decode(s.payload.to_bytes(), RobotState))),
+            self.session.declare_subscriber(keys.sim_events, lambda s: self.events.append(codec.decode(s.payload.to_bytes(), EpisodeEvent))),
+        ]
+
+    def command(self, **fields) -> EpisodeEvent | str:
+        cmd = EpisodeCommand.now("test", 1, **fields)
+        for reply in self.session.get(self.keys.sim_episode, payload=codec.encode(cmd), timeout=20.0):
+            if reply.ok is not None:
+                return codec.decode(reply.ok.payload.to_bytes(), EpisodeEvent)
+            return reply.err.payload.to_string()
+        return "no reply"
+
+    def wait_for(self, kind: str, timeout: float = 20.0) -> EpisodeEvent:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for e in list(self.events):
+                if e.kind == kind:
+                    return e
+            time.sleep(0.01)
+        raise AssertionError(f"no {kind} event; got {[e.kind for e in self.events]}")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def wait_until_seen(sim: SimService, service: str, timeout: float = 10.0) -> None:
+    """Block until the sim's own session sees `service`'s liveliness token (so queries can reach it)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if any(r.ok is not None for r in sim.session.liveliness().get(sim.keys.alive(service, "*"), timeout=0.5)):
+            time.sleep(0.1)
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{service} never came up")
+
+
+@pytest.fixture
+def rig(request):
+    """A sim service, a fake policy and a client, in a fresh namespace."""
+    make, sim_overrides = request.param if hasattr(request, "param") else (constant_chunk(0.3), {})
+    ns = f"simtest{next(_ns)}x{int(time.time() * 1000) % 10**8}"
+    sim = SimService(SimSettings(namespace=ns, width=32, height=32, real_time=False, chunk_timeout_s=0.4,
+                                 zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), **sim_overrides))
+    with sim:
+        loc = sim.listen_locators()
+        policy = FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), make)
+        with policy:
+            client = Client(sim.keys, loc)
+            wait_until_seen(sim, "policy")
+            yield sim, policy, client
+            client.close()
+
+
+def test_executes_first_n_of_each_chunk_and_times_out(rig) -> None:
+    sim, policy, client = rig
+    started = client.command(action="start", task="block_bowl", seed=0, max_steps=24)
+    assert isinstance(started, EpisodeEvent) and started.kind == "started"
+    end = client.wait_for("timeout")
+    assert end.step == 24
+    assert [o.step for o in policy.observations] == [0, 8, 16]  # 8 of each 10-step chunk, then re-query
+    moving = [s for s in client.states if s.episode_id == started.episode_id and s.step > 0]
+    assert len(moving) == 24 and all(abs(s.joint_velocity[0] - 0.3) < 0.02 for s in moving[2:])
+
+
+def _alternating():
+    calls = itertools.count()
+
+    def make(obs):
+        return None if next(calls) % 2 else np.tile(np.r_[0.3, np.zeros(7)], (10, 1))
+
+    return make
+
+
+@pytest.mark.parametrize("rig", [(_alternating(), {})], indirect=True)
+def test_invalid_chunk_holds_and_never_replays(rig) -> None:
+    sim, policy, client = rig
+    client.command(action="start", task="block_bowl", seed=0, max_steps=20)
+    client.wait_for("timeout")
+    hold = client.wait_for("hold")
+    assert "invalid" in hold.detail["reason"]
+    # step 8 was answered with an invalid chunk: step 9 is a held step, not the last chunk again
+    held = [s for s in client.states if s.step == 9][0]
+    assert held.holding and np.max(np.abs(held.joint_velocity)) < 0.05
+    assert client.wait_for("resumed")
+
+
+@pytest.mark.parametrize("rig", [(constant_chunk(1.5), {})], indirect=True)
+def test_out_of_range_chunk_is_refused(rig) -> None:
+    sim, policy, client = rig
+    client.command(action="start", task="block_bowl", seed=0, max_steps=3)
+    client.wait_for("timeout")
+    assert "outside" in client.wait_for("hold").detail["reason"]
+    assert all(s.holding and np.allclose(s.joint_velocity, 0, atol=1e-3) for s in client.states if s.step > 0)
+
+
+def test_bad_commands_are_typed_errors_and_nothing_starts(rig) -> None:
+    sim, policy, client = rig
+    assert "unknown task" in client.command(action="start", task="no_such_task")
+    assert "accepts the instructions" in client.command(action="start", task="block_bowl", instruction="juggle")
+    assert sim.episode is None
+    stopped = client.command(action="stop")
+    assert stopped.kind == "stopped" and stopped.detail.get("idle")
+
+
+def test_stop_ends_the_episode(rig) -> None:
+    sim, policy, client = rig
+    client.command(action="start", task="scattered_blocks", seed=1, max_steps=100_000)
+    time.sleep(0.5)
+    ev = client.command(action="stop")
+    assert ev.kind == "stopped" and sim.episode is None
