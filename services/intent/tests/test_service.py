@@ -199,3 +199,42 @@ def test_settings_from_the_environment(monkeypatch):
     monkeypatch.setenv("TOKENSTEER_FILTER__ON_CONFIDENCE", "0.1")
     with pytest.raises(ValueError, match="off_confidence"):
         IntentSettings()
+
+
+def test_oracle_user_reads_robot_state_and_episode_goal_over_zenoh():
+    """The scripted plugin's simulated user, with the goal from a sim episode event."""
+    import threading
+
+    from tokensteer_proto.messages import EpisodeEvent, RobotState
+
+    settings = _settings(unique_namespace(), "scripted", plugin_options={"scripted": {
+        "mode": "oracle", "error_rate": 0.0, "burst_s": 0.3, "reaction_s": 0.05, "tolerance_m": 0.03}})
+    with IntentService(settings) as svc:
+        listener = Listener(svc)
+        ee = [np.array([0.5, 0.0, 0.3])]
+        stop = threading.Event()
+
+        def sim() -> None:
+            seq = 0
+            while not stop.is_set():
+                seq += 1
+                listener.session.put(svc.keys.robot_state, codec.encode(RobotState.now(
+                    "sim.t", seq, joint_position=np.zeros(7), joint_velocity=np.zeros(7), gripper_position=0.0,
+                    ee_position=ee[0], ee_quat=np.array([1.0, 0, 0, 0]))))
+                stop.wait(1 / 15)
+
+        thread = threading.Thread(target=sim, daemon=True)
+        thread.start()
+        try:
+            time.sleep(0.3)
+            assert not any(m.active for _, m in list(listener.directions.queue))  # no goal yet: no steering
+            listener.session.put(svc.keys.sim_events, codec.encode(EpisodeEvent.now(
+                "sim.t", 1, episode_id="ep-1", kind="started", detail={"target_x": 0.5, "target_y": -0.3, "target_z": 0.3})))
+            assert listener.next_active(direction="right").source == "scripted"
+            ee[0] = np.array([0.5, -0.29, 0.3])  # arrived
+            listener.next_released()
+            time.sleep(0.5)
+            assert not any(m.active for _, m in list(listener.directions.queue))  # arrived: no more steering
+        finally:
+            stop.set()
+            listener.close()

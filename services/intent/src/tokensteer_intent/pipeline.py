@@ -71,7 +71,10 @@ class IntentPipeline:
         for gate in self.gates.values():
             gate.check(now)
         owner = self._choose()
-        state = IDLE if owner is None else self.gates[owner].state
+        if owner is not None:
+            state = self.gates[owner].state
+        else:  # released: keep the last owner's reason (released / timeout / low-confidence)
+            state = self.gates[self.owner].state if self.owner is not None else IDLE
         source = owner or (self.owner or self._last_source)
         if owner is not None:
             self._last_source = owner
