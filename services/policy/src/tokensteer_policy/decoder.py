@@ -93,44 +93,50 @@ class DecodeResult:
         return True, None
 
 
-def _entropy(logp: torch.Tensor) -> float:
+def _stats(rows: torch.Tensor, action_idx: torch.Tensor, top_k: int) -> tuple[np.ndarray, ...]:
+    """Entropy over the full vocabulary and over the action range, and the top-k, of the model's
+    own (unconstrained, temperature-1) distributions `rows` [n, V]."""
+    logp = torch.log_softmax(rows.double(), dim=-1)
     p = logp.exp()
-    return float(-(p * torch.where(p > 0, logp, torch.zeros_like(logp))).sum())
+    ent_full = -(p * torch.where(p > 0, logp, torch.zeros_like(logp))).sum(-1)
+    la = torch.log_softmax(logp[:, action_idx], dim=-1)
+    pa = la.exp()
+    ent_action = -(pa * torch.where(pa > 0, la, torch.zeros_like(la))).sum(-1)
+    top = torch.topk(logp, min(top_k, logp.shape[-1]), dim=-1)
+    return ent_action.numpy(), ent_full.numpy(), top.indices.numpy(), top.values.exp().numpy(), p
 
 
-class _Stats:
-    """Per-position statistics of the model's own (unconstrained, temperature 1) distribution."""
-
-    def __init__(self, action_idx: torch.Tensor, top_k: int) -> None:
-        self.action_idx = action_idx
-        self.top_k = top_k
-
-    def __call__(self, logits: torch.Tensor) -> tuple[float, float, list[int], list[float], torch.Tensor]:
-        logp = torch.log_softmax(logits.double(), dim=-1)
-        ent_full = _entropy(logp)
-        ent_action = _entropy(torch.log_softmax(logp[self.action_idx], dim=-1))
-        k = min(self.top_k, logp.numel())
-        top = torch.topk(logp, k)
-        return ent_action, ent_full, top.indices.tolist(), top.values.exp().tolist(), logp
-
-
-def _choose(logits: torch.Tensor, allowed: torch.Tensor | None, sampling: Sampling, gen: torch.Generator | None) -> int:
+def _choose(logits: torch.Tensor, sampling: Sampling, gen: torch.Generator | None) -> int:
+    """Pick the next id from the whole vocabulary."""
     if sampling.mode == "greedy":
-        if allowed is None:
-            return int(torch.argmax(logits))
-        return int(torch.argmax(torch.where(allowed, logits.float(), torch.tensor(-math.inf))))
-    z = logits.double() / sampling.temperature
-    if allowed is not None:
-        z = torch.where(allowed, z, torch.tensor(-math.inf, dtype=z.dtype))
-    probs = torch.softmax(z, dim=-1)
+        return int(torch.argmax(logits))
+    probs = torch.softmax(logits.double() / sampling.temperature, dim=-1)
     if sampling.top_p < 1.0:
-        sp, si = torch.sort(probs, descending=True)
-        keep = torch.cumsum(sp, 0) - sp < sampling.top_p
-        keep[0] = True
-        filt = torch.zeros_like(probs)
-        filt[si[keep]] = sp[keep]
-        probs = filt / filt.sum()
+        probs = torch.from_numpy(_top_p(probs.numpy(), sampling.top_p))
     return int(torch.multinomial(probs, 1, generator=gen))
+
+
+def _top_p(probs: np.ndarray, top_p: float) -> np.ndarray:
+    order = np.argsort(-probs, kind="stable")
+    sp = probs[order]
+    keep = np.cumsum(sp) - sp < top_p
+    keep[0] = True
+    out = np.zeros_like(probs)
+    out[order[keep]] = sp[keep]
+    return out / out.sum()
+
+
+def _choose_allowed(act: np.ndarray, ok: np.ndarray, sampling: Sampling, rng: np.random.Generator) -> int:
+    """Pick a FAST id among `ok` from the action-range logits `act` (renormalised over `ok`)."""
+    idx = np.flatnonzero(ok)
+    if sampling.mode == "greedy":
+        return int(idx[np.argmax(act[idx])])
+    z = act[idx].astype(np.float64) / sampling.temperature
+    p = np.exp(z - z.max())
+    p /= p.sum()
+    if sampling.top_p < 1.0:
+        p = _top_p(p, sampling.top_p)
+    return int(idx[rng.choice(idx.size, p=p)])
 
 
 def decode(
@@ -163,12 +169,11 @@ def decode(
     b_eff = b if w_eff > 0 else 0
     forced_fast = [int(t) for t in steering_ids[b_eff : b_eff + w_eff]]
     counts = constraint.counts if constraint is not None else None
-    gen = None
-    if sampling.mode == "sample":
-        gen = torch.Generator().manual_seed(sampling.seed if sampling.seed is not None else int(time.time_ns() % 2**62))
+    seed = sampling.seed if sampling.seed is not None else int(time.time_ns() % 2**62)
+    gen = torch.Generator().manual_seed(seed) if sampling.mode == "sample" else None
+    rng = np.random.default_rng(seed)
     action_idx = torch.as_tensor(vocab.fast_text_ids)
-    stats = _Stats(action_idx, top_k)
-    allowed_buf = torch.zeros(vocab.size, dtype=torch.bool)
+    action_idx_dev: dict[torch.device, torch.Tensor] = {}
 
     t0 = time.perf_counter()
     state, last = model.prefill(observation)
@@ -184,7 +189,7 @@ def decode(
         rows[0] = last[-1] if last.dim() > 1 else last
     seq: list[int] = []
     kinds: list[str] = []
-    masked: list[float] = []
+    masks: dict[int, np.ndarray] = {}  # generated position -> allowed ids (constrained free steps)
     step_ms: list[float] = []
     stop: Literal["end", "max_len", "dead_end"] = "max_len"
     used = 0
@@ -215,7 +220,6 @@ def decode(
             pending.append(forced_tok)
             seq.append(forced_tok)
             kinds.append("prefix" if a < 0 else "forced")
-            masked.append(0.0)
             if a >= 0 and counts is not None:
                 used += int(counts[forced_fast[a - b_eff]])
             pos += 1
@@ -223,27 +227,29 @@ def decode(
             continue
         flush()
         logits = rows[pos]
-        allowed = None
-        mass = 0.0
         if constraint is not None and a >= 0:
             ahead = sum(int(counts[t]) for t in forced_fast[max(0, a - b_eff + 1):]) if a < b_eff + w_eff else 0
             k_before = max(0, b_eff - a - 1) if w_eff > 0 and a < b_eff else 0
             n_forced_ahead = w_eff if a < b_eff else 0
             steps_left = max_len - a - 1 - n_forced_ahead
             ok, end_ok = constraint.allowed(constraint.n_coeff - used - ahead, k_before, steps_left)
-            allowed_buf.zero_()
-            allowed_buf[action_idx[torch.from_numpy(ok)]] = True
-            allowed_buf[vocab.end_id] = end_ok
-            if not bool(allowed_buf.any()):
+            if end_ok:  # exactly H*D reached: only the end marker (no token adds zero coefficients)
+                tok = vocab.end_id
+                masks[pos] = np.array([vocab.end_id])
+            elif ok.any():
+                dev = logits.device
+                if dev not in action_idx_dev:
+                    action_idx_dev[dev] = action_idx.to(dev)
+                act = logits.index_select(0, action_idx_dev[dev]).float().cpu().numpy()
+                tok = int(vocab.fast_text_ids[_choose_allowed(act, ok, sampling, rng)])
+                masks[pos] = vocab.fast_text_ids[ok]
+            else:
                 stop = "dead_end"
                 break
-            allowed = allowed_buf
-            p = torch.softmax(logits.double(), dim=-1)
-            mass = float(1.0 - p[allowed].sum())
-        tok = _choose(logits, allowed, sampling, gen)
+        else:
+            tok = _choose(logits, sampling, gen)
         seq.append(tok)
         kinds.append("prefix" if a < 0 else "free")
-        masked.append(max(0.0, mass))
         step_ms.append((time.perf_counter() - ts) * 1e3)
         pos += 1
         if tok == vocab.end_id and (a >= 0 or not force_prefix):
@@ -263,11 +269,15 @@ def decode(
     span = seq[n_pre:]
     prefix_ok = prefix == list(vocab.prefix_ids) and (stop != "end" or n_pre == n_prefix)
     n = len(span)
-    ent_a, ent_f, tops, topp = np.zeros(n), np.zeros(n), np.zeros((n, top_k), np.int64), np.zeros((n, top_k))
-    for i in range(n):
-        ea, ef, ti, tp = stats(rows[n_pre + i])[:4]
-        ent_a[i], ent_f[i] = ea, ef
-        tops[i, : len(ti)], topp[i, : len(tp)] = ti, tp
+    if n:
+        ent_a, ent_f, tops, topp, probs = _stats(torch.stack([rows[n_pre + i] for i in range(n)]), action_idx, top_k)
+        masked = np.zeros(n)
+        for i in range(n):
+            if n_pre + i in masks:
+                masked[i] = max(0.0, 1.0 - float(probs[i, torch.from_numpy(masks[n_pre + i])].sum()))
+    else:
+        ent_a = ent_f = masked = np.zeros(0)
+        tops, topp = np.zeros((0, top_k), np.int64), np.zeros((0, top_k))
     fast = np.array(
         [END_FAST_ID if t == vocab.end_id else (vocab.to_fast(t) if vocab.to_fast(t) >= 0 else TEXT_FAST_ID) for t in span],
         dtype=np.int64,
@@ -280,7 +290,7 @@ def decode(
         forced=np.array([k == "forced" for k in kinds[n_pre:]], dtype=bool),
         entropy_action=ent_a,
         entropy_full=ent_f,
-        masked_mass=np.array(masked[n_pre:], dtype=np.float64),
+        masked_mass=np.asarray(masked, dtype=np.float64),
         top_ids=tops,
         top_probs=topp,
         window_start=b_eff,
