@@ -151,25 +151,28 @@ class TinyCheckpoint:
     arch: TinyArch = field(default_factory=TinyArch)
 
 
-def tiny_config(arch: TinyArch, text_dir: Path, fast_dir: Path, horizon: int = 10, action_dim: int = 8, n_cameras: int = 3):
-    """A PI0FastConfig for a DROID-shaped tiny model (quantile normalisation, n_action_steps = chunk)."""
+def tiny_config(arch: TinyArch | None, text_dir: Path, fast_dir: Path, horizon: int = 10, action_dim: int = 8,
+                n_cameras: int = 3, *, variant: str = "gemma_300m", dtype: str = "float32", device: str = "cpu"):
+    """A DROID-shaped PI0FastConfig (3 cameras, 8-dim state and action, quantile normalisation,
+    n_action_steps = chunk_size). `arch=None` keeps LeRobot's full-size `variant` and 224 px images."""
     from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
     from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
 
+    side = arch.image_size if arch is not None else 224
     names = ["exterior_image_1_left", "zero_image", "wrist_image_left"][:n_cameras] if n_cameras <= 3 else [f"cam{i}" for i in range(n_cameras)]
-    inputs = {f"observation.images.{n}": PolicyFeature(FeatureType.VISUAL, (3, arch.image_size, arch.image_size)) for n in names}
+    inputs = {f"observation.images.{n}": PolicyFeature(FeatureType.VISUAL, (3, side, side)) for n in names}
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (action_dim,))
     return PI0FastConfig(
-        paligemma_variant="gemma_300m",
+        paligemma_variant=variant,
         action_expert_variant="gemma_300m",
-        dtype="float32",
+        dtype=dtype,
         chunk_size=horizon,
         n_action_steps=horizon,
         max_state_dim=action_dim,
         max_action_dim=action_dim,
         max_action_tokens=128,
         max_decoding_steps=128,
-        image_resolution=(arch.image_size, arch.image_size),
+        image_resolution=(side, side),
         tokenizer_max_length=64,
         text_tokenizer_name=str(text_dir),
         action_tokenizer_name=str(fast_dir),
@@ -180,7 +183,7 @@ def tiny_config(arch: TinyArch, text_dir: Path, fast_dir: Path, horizon: int = 1
             "STATE": NormalizationMode.QUANTILES,
             "ACTION": NormalizationMode.QUANTILES,
         },
-        device="cpu",
+        device=device,
         push_to_hub=False,
     )
 
