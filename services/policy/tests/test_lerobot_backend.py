@@ -140,3 +140,31 @@ def test_strict_loading(tiny_ckpt, tmp_path):
     (bad / "model.safetensors").unlink()
     with pytest.raises(CheckpointError, match="model.safetensors"):
         load_policy(bad, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu")
+
+
+def test_fast_mapping_and_chunks_agree_with_lerobot(tiny_policy, state_stats, fast_tok, codec, grammar):
+    """Our FAST id <-> text id map is LeRobot's, and LeRobot's own detokenizer turns our constrained
+    decode into the same (normalised) chunk our strict codec gives."""
+    m = model(tiny_policy, state_stats)
+    text = torch.as_tensor(m.vocab.fast_text_ids)
+    assert torch.equal(tiny_policy._paligemma_tokens_to_act_tokens(text), torch.arange(m.vocab.fast_size))
+    for seed in range(3):
+        r = decode(m, make_obs(20 + seed), steering(fast_tok, seed), b=0, w=2, max_len=100, constraint=grammar,
+                   sampling=Sampling(mode="sample", seed=seed))
+        ours = codec.decode(r.action_fast_ids)
+        assert ours.valid
+        theirs = tiny_policy.detokenize_actions(torch.tensor(r.prefix_ids + r.text_ids), 10, 8)
+        np.testing.assert_allclose(theirs.numpy(), ours.normalized, atol=1e-5)
+        np.testing.assert_allclose(fast_tok.decode(r.action_fast_ids), ours.normalized, atol=1e-12)
+
+
+def test_bfloat16_loads_strictly_and_decodes_valid_chunks(tiny_ckpt, state_stats, codec, grammar):
+    pol = load_policy(tiny_ckpt.root, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu", dtype="bfloat16")
+    m = model(pol, state_stats)
+    assert m.bf16
+    r = decode(m, make_obs(30), max_len=100, constraint=grammar)
+    assert codec.decode(r.action_fast_ids).valid
+    lr = model(pol, state_stats, "lerobot")
+    r = decode(lr, make_obs(31), max_len=30, force_prefix=False)
+    ours = r.prefix_ids + r.text_ids
+    assert ours == lr.lerobot_decode(make_obs(31), len(ours))[: len(ours)]
