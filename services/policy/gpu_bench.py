@@ -69,7 +69,7 @@ def main(args: Args) -> int:
     build_s = time.perf_counter() - t0
     model = Pi0FastModel(policy, layout="training", state_q01=np.full(8, -3.0), state_q99=np.full(8, 3.0))
     codec = ActionCodec(policy.action_tokenizer, 10, 8, Normalizer("identity", NormStats(), 8))
-    grammar = FastGrammar(codec.counts, codec.n_coeff)
+    grammar = codec.grammar()
     side = 224 if arch is None else arch.image_size
     steer = bench.steering_from(fast, 10, 8)
     timing = bench.timing(model, grammar, [make_obs(i, side=side) for i in range(args.runs)], steer)

@@ -106,11 +106,11 @@ def test_constraint_gives_exact_coefficient_count(b, w, seed):
     counts = rng.integers(1, 5, FAST)
     counts[rng.integers(0, FAST, 3)] = 0  # tokens that decode to nothing are never chosen
     n = 20
-    g = FastGrammar(counts, n)
+    g = FastGrammar.from_counts(counts, n)
     # a steering sequence that itself decodes to exactly n coefficients
     steer, tot = [], 0
     while tot < n:
-        cand = [t for t in range(FAST) if 1 <= counts[t] <= n - tot and g.reach[n - tot - counts[t]]]
+        cand = [t for t in range(FAST) if 1 <= counts[t] <= n - tot and g.reach[tot + counts[t], 0]]
         t = int(rng.choice(cand))
         steer.append(t)
         tot += counts[t]
@@ -134,18 +134,81 @@ def test_unconstrained_can_be_malformed_and_is_reported():
 
 def test_grammar_refuses_impossible_budget():
     with pytest.raises(ValueError):
-        FastGrammar(np.array([2, 4, 0]), 5)
-    g = FastGrammar(np.array([2, 3]), 7)
-    ok, end_ok = g.allowed(7)
+        FastGrammar.from_counts(np.array([2, 4, 0]), 5)
+    g = FastGrammar.from_counts(np.array([2, 3]), 7)
+    ok, end_ok = g.allowed((0, 0))
     assert ok.tolist() == [True, True] and not end_ok
-    ok, end_ok = g.allowed(2)
+    ok, end_ok = g.allowed((5, 0))
     assert ok.tolist() == [True, False] and not end_ok
-    ok, end_ok = g.allowed(1)
+    ok, end_ok = g.allowed((6, 0))
     assert not ok.any() and not end_ok
-    ok, end_ok = g.allowed(0)
+    ok, end_ok = g.allowed((7, 0))
     assert not ok.any() and end_ok
-    # exactly one more free token before the window, window worth 0 here: 5 = 2 + 3 or 3 + 2
-    ok, _ = g.allowed(5, free_before_window=1)
-    assert ok.tolist() == [True, True]
-    ok, _ = g.allowed(4, free_before_window=1)  # 2 + 2 only
-    assert ok.tolist() == [True, False]
+    # a forced token worth 3 is still ahead: this + 3 + rest = 7
+    ok, _ = g.allowed((0, 0), forced_ahead=[1])
+    assert ok.tolist() == [True, False]  # 2 + 3 + 2; 3 + 3 + 1 is impossible
+    ok, _ = g.allowed((0, 0), forced_ahead=[1], free_before_window=1)
+    assert ok.tolist() == [True, False]  # 2 + 2 + 3 only
+    ok, end_ok = g.allowed((2, 0), forced_ahead=[1])
+    assert ok.tolist() == [True, False] and not end_ok
+
+
+def _byte_level_fast(seed: int = 0):
+    """A byte-level BPE over FAST-like text whose characters need 1 or 2 UTF-8 bytes (as the
+    public FAST tokenizer: ByteLevel BPE, coefficients shifted by min_token up to ~700)."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    rng = np.random.default_rng(seed)
+    texts = ["".join(chr(int(c)) for c in rng.choice([100, 110, 126, 127, 128, 129, 200, 255, 300, 700], size=20)) for _ in range(300)]
+    tok = Tokenizer(models.BPE())
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(vocab_size=400, initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
+    tok.train_from_iterator(texts, trainer=trainer)
+    return PreTrainedTokenizerFast(tokenizer_object=tok, clean_up_tokenization_spaces=False), texts
+
+
+def test_byte_level_tokens_split_characters_and_the_grammar_still_guarantees_the_count():
+    from tokensteer_policy.codec import ActionCodec, token_bytes
+    from tokensteer_proto.messages import NormStats
+    from tokensteer_proto.normalize import Normalizer
+
+    bpe, texts = _byte_level_fast()
+    size = len(bpe)
+    # per-token character counts do not add up: some tokens hold half a character
+    assert any(bpe.decode([i]) == "\ufffd" for i in range(size))
+    n = 20
+
+    class Proc:
+        bpe_tokenizer, min_token, scale, vocab_size = bpe, 0, 10.0, size
+
+    codec = ActionCodec(Proc, 4, 5, Normalizer("identity", NormStats(), 5))
+    assert len(token_bytes(bpe, size)) == size
+    g = codec.grammar()
+    assert g.valid[1].any() and not np.array_equal(g.valid[0], g.valid[1])  # continuation-only tokens exist
+
+    class ByteModel(FakeModel):
+        def __init__(self):
+            super().__init__()
+            self.vocab = Vocab(size=size + 10, fast_text_ids=np.arange(size + 9, 9, -1), end_id=3, prefix_ids=PREFIX, start_ids=(BOS,))
+            self.V = size + 10
+
+        def _logits(self, history):
+            seed = int.from_bytes(hashlib.sha256(repr(history).encode()).digest()[:8], "little")
+            return torch.randn(self.V, generator=torch.Generator().manual_seed(seed)) * 3
+
+    bad_unconstrained = 0
+    for seed in range(12):
+        steer = bpe(texts[seed])["input_ids"]
+        for b, w in ((0, 0), (0, 2), (1, 2)):
+            m = ByteModel()
+            s = Sampling(mode="sample", seed=seed)
+            r = decode(m, ("o", seed), steer, b=b, w=w, max_len=60, constraint=g, sampling=s)
+            assert r.well_formed == (True, None), r.stop
+            d = codec.decode(r.action_fast_ids)
+            assert d.valid, d.reason
+            assert len(bpe.decode(r.action_fast_ids)) == n
+            free = decode(ByteModel(), ("o", seed), steer, b=b, w=w, max_len=60, constraint=None, sampling=s, force_prefix=True)
+            bad_unconstrained += not (free.well_formed[0] and codec.decode(free.action_fast_ids).valid)
+    assert bad_unconstrained > 0

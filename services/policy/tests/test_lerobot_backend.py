@@ -27,7 +27,7 @@ def codec(tiny_policy):
 
 @pytest.fixture(scope="module")
 def grammar(codec):
-    return FastGrammar(codec.counts, codec.n_coeff)
+    return codec.grammar()
 
 
 def model(policy, stats, layout="training"):

@@ -1,14 +1,17 @@
 """FAST ids -> an H x D action chunk, strictly: exactly H*D coefficients, finite, or invalid.
 
-The coefficient count of every FAST token is read off the policy's own FAST processor
-(`bpe_tokenizer.decode([t])`, what LeRobot decodes). The grammar constraint relies on counts
-adding up over a sequence, so every decode also checks that the processor's real decode of the
-whole sequence equals the concatenation of its tokens; if a tokenizer ever merged or cleaned
-text across token boundaries, the chunk is invalid instead of silently different.
+Every FAST token is read off the policy's own FAST processor as a byte string: the UTF-8 of its
+vocabulary string for a character-level BPE (decoder absent or `Fuse`: tokensteer's format), the
+raw bytes for a byte-level BPE (decoder `ByteLevel`: the public FAST tokenizer). A chunk is the
+strict UTF-8 decode of the concatenated bytes, one character per coefficient; every decode also
+checks that the processor's own `bpe_tokenizer.decode(ids)` (what LeRobot decodes) gives the same
+text, so a tokenizer that cleans or merges text across token boundaries yields an invalid chunk
+instead of a silently different one.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,6 +20,48 @@ import numpy as np
 from tokensteer_proto.errors import SpecMismatchError
 from tokensteer_proto.fast_processor import dequantise, from_text
 from tokensteer_proto.normalize import Normalizer
+
+from .grammar import FastGrammar
+
+
+def _byte_decoder() -> dict[str, int]:
+    """Inverse of the GPT-2 byte -> printable character table used by ByteLevel BPE."""
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    n = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + n)
+            n += 1
+    return {chr(c): b for b, c in zip(bs, cs)}
+
+
+def token_bytes(bpe: Any, size: int) -> list[bytes]:
+    """The byte string each of `size` token ids stands for (b"" for special tokens)."""
+    backend = getattr(bpe, "backend_tokenizer", None) or getattr(bpe, "_tokenizer", None)
+    if backend is None:
+        raise SpecMismatchError("FAST processor's bpe_tokenizer has no `tokenizers` backend")
+    decoder = json.loads(backend.to_str()).get("decoder") or {}
+    kind = decoder.get("type")
+    if kind == "Sequence":
+        kinds = {d.get("type") for d in decoder.get("decoders", [])}
+        kind = "ByteLevel" if "ByteLevel" in kinds else ("Fuse" if kinds <= {"Fuse"} else ",".join(sorted(map(str, kinds))))
+    raw = bpe.convert_ids_to_tokens(list(range(size)))
+    special = set(getattr(bpe, "all_special_ids", []) or [])
+    out: list[bytes] = []
+    if kind == "ByteLevel":
+        table = _byte_decoder()
+        for i, tok in enumerate(raw):
+            if tok is None or i in special or any(ch not in table for ch in tok):
+                out.append(b"")
+            else:
+                out.append(bytes(table[ch] for ch in tok))
+    elif kind in (None, "Fuse"):
+        out = [b"" if (tok is None or i in special) else tok.encode("utf-8") for i, tok in enumerate(raw)]
+    else:
+        raise SpecMismatchError(f"FAST tokenizer decoder {kind!r} is not supported (ByteLevel or none/Fuse)")
+    return out
 
 
 @dataclass
@@ -40,23 +85,19 @@ class ActionCodec:
         self.action_dim = int(action_dim)
         self.normalizer = normalizer
         size = int(getattr(processor, "vocab_size", 0) or len(self.bpe))
-        self.strings = [self.bpe.decode([i]) for i in range(size)]
-        raw = self.bpe.convert_ids_to_tokens(list(range(size)))
-        bad = [i for i in range(size) if raw[i] is not None and self.strings[i] != raw[i]]
-        if bad:
-            raise SpecMismatchError(
-                f"FAST processor decodes {len(bad)} token(s) differently from their vocabulary strings (e.g. id {bad[0]}); "
-                "coefficient counts would not add up"
-            )
-        self.counts = np.array([len(s) for s in self.strings], dtype=np.int64)
+        self.token_bytes = token_bytes(self.bpe, size)
 
     @property
     def vocab_size(self) -> int:
-        return int(self.counts.size)
+        return len(self.token_bytes)
 
     @property
     def n_coeff(self) -> int:
         return self.horizon * self.action_dim
+
+    def grammar(self) -> FastGrammar:
+        """The decoding constraint for this tokenizer and chunk shape."""
+        return FastGrammar(self.token_bytes, self.n_coeff)
 
     def decode(self, fast_ids: list[int]) -> Decoded:
         """Decode FAST ids (end marker already removed) strictly; un-normalise only a valid chunk."""
@@ -64,13 +105,15 @@ class ActionCodec:
             return Decoded(False, "no action tokens")
         if any(not 0 <= t < self.vocab_size for t in fast_ids):
             return Decoded(False, "token outside the FAST vocabulary")
-        table = "".join(self.strings[t] for t in fast_ids)
-        real = self.bpe.decode(list(fast_ids))
-        if real != table:
-            return Decoded(False, "FAST decode is not the concatenation of its tokens")
-        if len(real) != self.n_coeff:
-            return Decoded(False, f"decodes to {len(real)} coefficients, expected {self.horizon}x{self.action_dim}={self.n_coeff}")
-        coeff = from_text(real, self.min_token).reshape(self.horizon, self.action_dim)
+        try:
+            text = b"".join(self.token_bytes[t] for t in fast_ids).decode("utf-8", errors="strict")
+        except UnicodeDecodeError:
+            return Decoded(False, "FAST bytes are not valid UTF-8 (a coefficient split across the end)")
+        if self.bpe.decode(list(fast_ids)) != text:
+            return Decoded(False, "the FAST processor's decode differs from the token bytes")
+        if len(text) != self.n_coeff:
+            return Decoded(False, f"decodes to {len(text)} coefficients, expected {self.horizon}x{self.action_dim}={self.n_coeff}")
+        coeff = from_text(text, self.min_token).reshape(self.horizon, self.action_dim)
         norm = dequantise(coeff, self.scale)
         if not np.all(np.isfinite(norm)):
             return Decoded(False, "non-finite normalised actions")

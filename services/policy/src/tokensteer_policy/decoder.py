@@ -161,14 +161,14 @@ def decode(
     if b < 0 or w < 0 or max_len < 1:
         raise ValueError("b, w must be >= 0 and max_len >= 1")
     vocab = model.vocab
-    if constraint is not None and constraint.counts.size != vocab.fast_size:
-        raise ValueError(f"constraint covers {constraint.counts.size} FAST ids, the model has {vocab.fast_size}")
+    if constraint is not None and len(constraint.token_bytes) != vocab.fast_size:
+        raise ValueError(f"constraint covers {len(constraint.token_bytes)} FAST ids, the model has {vocab.fast_size}")
     force_prefix = constraint is not None if force_prefix is None else force_prefix
     steer = vocab.to_text(steering_ids)
     w_eff = max(0, min(w, len(steer) - b)) if w > 0 else 0
     b_eff = b if w_eff > 0 else 0
     forced_fast = [int(t) for t in steering_ids[b_eff : b_eff + w_eff]]
-    counts = constraint.counts if constraint is not None else None
+    gstate = (0, 0)  # grammar state: (coefficients completed, UTF-8 bytes pending)
     seed = sampling.seed if sampling.seed is not None else int(time.time_ns() % 2**62)
     gen = torch.Generator().manual_seed(seed) if sampling.mode == "sample" else None
     rng = np.random.default_rng(seed)
@@ -192,7 +192,7 @@ def decode(
     masks: dict[int, np.ndarray] = {}  # generated position -> allowed ids (constrained free steps)
     step_ms: list[float] = []
     stop: Literal["end", "max_len", "dead_end"] = "max_len"
-    used = 0
+    broken = False  # a forced token the grammar cannot accept (the chunk will be invalid)
     total_len = n_prefix + max_len
 
     def flush() -> None:
@@ -220,19 +220,23 @@ def decode(
             pending.append(forced_tok)
             seq.append(forced_tok)
             kinds.append("prefix" if a < 0 else "forced")
-            if a >= 0 and counts is not None:
-                used += int(counts[forced_fast[a - b_eff]])
+            if a >= 0 and constraint is not None and not broken:
+                nxt = constraint.step(gstate, forced_fast[a - b_eff])
+                broken = nxt is None
+                gstate = nxt if nxt is not None else gstate
             pos += 1
             step_ms.append((time.perf_counter() - ts) * 1e3)
             continue
         flush()
         logits = rows[pos]
+        if constraint is not None and a >= 0 and broken:
+            stop = "dead_end"
+            break
         if constraint is not None and a >= 0:
-            ahead = sum(int(counts[t]) for t in forced_fast[max(0, a - b_eff + 1):]) if a < b_eff + w_eff else 0
-            k_before = max(0, b_eff - a - 1) if w_eff > 0 and a < b_eff else 0
-            n_forced_ahead = w_eff if a < b_eff else 0
-            steps_left = max_len - a - 1 - n_forced_ahead
-            ok, end_ok = constraint.allowed(constraint.n_coeff - used - ahead, k_before, steps_left)
+            ahead = forced_fast[max(0, a - b_eff + 1):] if a < b_eff + w_eff else []
+            k_before = max(0, b_eff - a - 1) if ahead else 0
+            steps_left = max_len - a - 1
+            ok, end_ok = constraint.allowed(gstate, ahead, k_before, steps_left)
             if end_ok:  # exactly H*D reached: only the end marker (no token adds zero coefficients)
                 tok = vocab.end_id
                 masks[pos] = np.array([vocab.end_id])
@@ -255,9 +259,10 @@ def decode(
         if tok == vocab.end_id and (a >= 0 or not force_prefix):
             stop = "end"
             break
-        if a >= 0 and counts is not None:
-            f = vocab.to_fast(tok)
-            used += int(counts[f]) if f >= 0 else 0
+        if a >= 0 and constraint is not None and tok != vocab.end_id and not broken:
+            nxt = constraint.step(gstate, vocab.to_fast(tok))
+            broken = nxt is None
+            gstate = nxt if nxt is not None else gstate
         pending_first = pos - 1
         pending = [tok]
     if any(s not in rows for s in range(len(seq))):

@@ -74,7 +74,7 @@ class PolicyEngine:
         self.codec = codec
         if codec.vocab_size != model.vocab.fast_size:
             raise SpecMismatchError(f"FAST processor has {codec.vocab_size} ids, the model maps {model.vocab.fast_size}")
-        self.grammar = FastGrammar(codec.counts, codec.n_coeff)
+        self.grammar = codec.grammar()
         self.normalization = normalization
         self.stats = stats
         self.tokenizer_files = tokenizer_files

@@ -1,90 +1,167 @@
 """Grammar-constrained FAST decoding: only token sequences that decode to exactly H x D coefficients.
 
-Each FAST token decodes to a known number of DCT coefficients (`counts[t]`, one per character
-of its string). Given the coefficients still to produce, a token is allowed when what remains
-after it can still be completed exactly — with exactly `k` more free tokens first when a forced
-steering window is still ahead (its tokens count toward the budget too). Tokens that decode to
-nothing are never allowed (they could loop forever). The exact-completion tables are small
-dynamic programmes over coefficient counts (0..H*D), computed once per constraint and cached.
+A FAST chunk is a string of H*D characters (one per quantised DCT coefficient). Tokens are byte
+strings: their UTF-8 text for a character-level BPE, the raw bytes for a byte-level BPE (the
+public FAST tokenizer is byte-level, so one token may end in the middle of a 2-byte character
+and a per-token character count would not add up). The grammar therefore tracks the UTF-8 state
+`(characters completed, continuation bytes pending)` and allows a token only when the bytes stay
+valid UTF-8 (overlong and surrogate lead bytes excluded, so every accepted sequence decodes
+strictly) and the state can still end at exactly `(H*D, 0)` — after exactly `k` more free tokens
+and the forced steering run when a window is still ahead (forced tokens count toward the budget).
+Tokens that add no bytes (special tokens) are never allowed.
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Sequence
 
 import numpy as np
 
+P = 4  # pending continuation bytes: 0..3
+State = tuple[int, int]
+
+
+def _lead(byte: int) -> int:
+    """Continuation bytes a lead byte announces; -1 if it may not start a character here."""
+    if byte < 0x80:
+        return 0
+    if 0xC2 <= byte <= 0xDF:
+        return 1
+    if 0xE1 <= byte <= 0xEC or 0xEE <= byte <= 0xEF:  # E0/ED need second-byte rules: excluded
+        return 2
+    if 0xF1 <= byte <= 0xF3:  # F0/F4 likewise
+        return 3
+    return -1
+
+
+def transitions(token_bytes: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """valid, delta, pout, each [P, V]: feeding token t in pending state p is valid, completes
+    delta[p, t] characters and leaves pout[p, t] continuation bytes pending."""
+    v = len(token_bytes)
+    valid = np.zeros((P, v), dtype=bool)
+    delta = np.zeros((P, v), dtype=np.int64)
+    pout = np.zeros((P, v), dtype=np.int64)
+    for t, bs in enumerate(token_bytes):
+        if not bs:
+            continue
+        for p0 in range(P):
+            p, n, ok = p0, 0, True
+            for byte in bs:
+                if p > 0:
+                    if byte & 0xC0 != 0x80:
+                        ok = False
+                        break
+                    p -= 1
+                    n += p == 0
+                else:
+                    need = _lead(byte)
+                    if need < 0:
+                        ok = False
+                        break
+                    p = need
+                    n += need == 0
+            valid[p0, t], delta[p0, t], pout[p0, t] = ok, n, p
+    return valid, delta, pout
+
 
 class FastGrammar:
-    """Which FAST tokens may come next so that the chunk ends at exactly `n_coeff` coefficients."""
+    """Which FAST tokens may come next so that the chunk ends at exactly `n_coeff` characters."""
 
-    def __init__(self, counts: np.ndarray, n_coeff: int) -> None:
-        counts = np.asarray(counts, dtype=np.int64)
-        if counts.ndim != 1 or counts.size == 0 or counts.min() < 0:
-            raise ValueError("counts must be a non-empty 1-D array of non-negative ints")
-        if n_coeff < 1:
-            raise ValueError("n_coeff must be positive")
-        self.counts = counts
+    def __init__(self, token_bytes: Sequence[bytes], n_coeff: int) -> None:
+        if n_coeff < 1 or not token_bytes:
+            raise ValueError("need tokens and a positive n_coeff")
         self.n_coeff = int(n_coeff)
-        self._usable = counts >= 1
-        self._sizes = sorted({int(c) for c in counts[self._usable] if c <= n_coeff})
-        if not self._sizes:
-            raise ValueError("no FAST token decodes to between 1 and n_coeff coefficients")
-        n = self.n_coeff
-        reach = np.zeros(n + 1, dtype=bool)  # reach[r]: r coefficients can be made by >= 0 tokens
-        reach[0] = True
-        min_tok = np.full(n + 1, np.iinfo(np.int64).max // 2, dtype=np.int64)
-        min_tok[0] = 0
-        for r in range(1, n + 1):
-            for c in self._sizes:
-                if c > r:
-                    break
-                if reach[r - c]:
-                    reach[r] = True
-                    min_tok[r] = min(min_tok[r], min_tok[r - c] + 1)
-        self.reach = reach
-        self.min_tokens = min_tok
-        if not reach[n]:
-            raise ValueError(f"no token sequence decodes to exactly {n} coefficients")
-        self._feasible = lru_cache(maxsize=512)(self._feasible_uncached)
+        self.token_bytes = [bytes(b) for b in token_bytes]
+        self.valid, self.delta, self.pout = transitions(self.token_bytes)
+        # character-level view for callers that want it (tokens that are whole characters)
+        whole = self.valid[0] & (self.pout[0] == 0) & ~self.valid[1:].any(0)
+        self.counts = np.where(whole, self.delta[0], 0)
+        self._moves = self._group()
+        self.reach, self.min_tokens = self._reach()
+        if not self.reach[0, 0]:
+            raise ValueError(f"no token sequence decodes to exactly {n_coeff} coefficients")
+        self._window = lru_cache(maxsize=256)(self._window_uncached)
 
-    def _exact(self, k: int) -> np.ndarray:
-        """exact[x]: x coefficients can be made by exactly k tokens."""
-        cur = np.zeros(self.n_coeff + 1, dtype=bool)
-        cur[0] = True
-        for _ in range(k):
-            nxt = np.zeros_like(cur)
-            for c in self._sizes:
-                nxt[c:] |= cur[: self.n_coeff + 1 - c]
-            cur = nxt
-        return cur
+    @classmethod
+    def from_counts(cls, counts: np.ndarray, n_coeff: int) -> FastGrammar:
+        """Character-additive tokens: token t decodes to `counts[t]` ASCII characters."""
+        return cls([b"a" * int(c) for c in np.asarray(counts)], n_coeff)
 
-    def _feasible_uncached(self, k: int) -> np.ndarray:
-        """feasible[r]: r = (exactly k tokens) + (any number of tokens)."""
-        if k == 0:
-            return self.reach
-        ex = self._exact(k)
-        out = np.zeros(self.n_coeff + 1, dtype=bool)
-        for x in np.flatnonzero(ex):
-            out[x:] |= self.reach[: self.n_coeff + 1 - x]
+    def _group(self) -> list[list[tuple[int, int]]]:
+        """Distinct (delta, pout) moves available from each pending state."""
+        out = []
+        for p in range(P):
+            ok = self.valid[p]
+            out.append(sorted({(int(d), int(q)) for d, q in zip(self.delta[p, ok], self.pout[p, ok])}))
         return out
 
-    def allowed(self, remaining: int, free_before_window: int = 0, steps_left: int | None = None) -> tuple[np.ndarray, bool]:
-        """Mask over FAST ids for the next free token, and whether the end marker is allowed.
+    def _back(self, target: np.ndarray) -> np.ndarray:
+        """One token back: states from which some single token reaches `target` [N+1, P]."""
+        n = self.n_coeff
+        out = np.zeros_like(target)
+        for p in range(P):
+            for d, q in self._moves[p]:
+                if d <= n:
+                    out[: n + 1 - d, p] |= target[d:, q]
+        return out
 
-        remaining: coefficients still to produce by free tokens (H*D minus those already
-            produced minus those the forced window still to come will produce).
-        free_before_window: free tokens that must still follow this one before the window.
-        steps_left: tokens that may still follow this one (max length), end marker included.
-        """
-        if remaining < 0:
-            return np.zeros(self.counts.size, dtype=bool), False
-        end_ok = remaining == 0 and free_before_window == 0
-        after = remaining - self.counts
-        ok = self._usable & (after >= 0)
-        feas = self._feasible(int(free_before_window))
-        idx = np.clip(after, 0, self.n_coeff)
-        ok &= feas[idx]
-        if steps_left is not None and free_before_window == 0:
-            ok &= self.min_tokens[idx] + 1 <= steps_left
+    def _reach(self) -> tuple[np.ndarray, np.ndarray]:
+        """reach[c, p]: (N, 0) reachable from (c, p); min_tokens[c, p]: fewest tokens to get there."""
+        n = self.n_coeff
+        big = np.iinfo(np.int64).max // 4
+        best = np.full((n + 1, P), big, dtype=np.int64)
+        best[n, 0] = 0
+        frontier = np.zeros((n + 1, P), dtype=bool)
+        frontier[n, 0] = True
+        steps = 0
+        while frontier.any() and steps < 8 * (n + 1):
+            steps += 1
+            prev = self._back(frontier) & (best == big)
+            best[prev] = steps
+            frontier = prev
+        reach = best < big
+        return reach, best
+
+    def step(self, state: State, token: int) -> State | None:
+        """The state after `token`, or None if it breaks the grammar."""
+        c, p = state
+        if not self.valid[p, token]:
+            return None
+        c2 = c + int(self.delta[p, token])
+        return (c2, int(self.pout[p, token])) if c2 <= self.n_coeff else None
+
+    def _window_uncached(self, forced: tuple[int, ...], k: int) -> np.ndarray:
+        """G[c, p]: from (c, p), exactly k free tokens, then `forced`, then anything, end at (N, 0)."""
+        n = self.n_coeff
+        g = np.zeros((n + 1, P), dtype=bool)
+        for c in range(n + 1):
+            for p in range(P):
+                s: State | None = (c, p)
+                for t in forced:
+                    s = self.step(s, t)
+                    if s is None:
+                        break
+                g[c, p] = s is not None and bool(self.reach[s])
+        for _ in range(k):
+            g = self._back(g)
+        return g
+
+    def allowed(self, state: State, forced_ahead: Sequence[int] = (), free_before_window: int = 0,
+                steps_left: int | None = None) -> tuple[np.ndarray, bool]:
+        """Mask over FAST ids for the next free token, and whether the end marker may come now.
+
+        forced_ahead: the forced steering tokens still to come (after `free_before_window` more
+            free tokens following this one). steps_left: tokens that may follow this one
+            (forced ones and the end marker included)."""
+        c, p = state
+        forced = tuple(int(t) for t in forced_ahead)
+        end_ok = (c, p) == (self.n_coeff, 0) and not forced
+        target = self._window(forced, int(free_before_window)) if forced else self.reach
+        c2 = c + self.delta[p]
+        fits = self.valid[p] & (c2 <= self.n_coeff)
+        idx = np.minimum(c2, self.n_coeff)
+        ok = fits & target[idx, self.pout[p]]
+        if steps_left is not None and not forced:
+            ok &= self.min_tokens[idx, self.pout[p]] + 1 <= steps_left
         return ok, end_ok
