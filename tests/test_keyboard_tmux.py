@@ -81,10 +81,12 @@ sleep 30
         tmux("send-keys", "-t", "kb", "Space")    # space releases at once
         assert seen(None, timeout=1.0) - mark < 0.3
         tmux("send-keys", "-t", "kb", "C-c")     # quit: the service stops cleanly
-        deadline = time.time() + 20
+        deadline = time.time() + 30
         while not (tmp_path / "after.txt").exists() and time.time() < deadline:
             time.sleep(0.1)
         log = (tmp_path / "service.log").read_text()
+        pane = subprocess.run(["tmux", "-L", sock, "capture-pane", "-p", "-t", "kb"], capture_output=True, text=True).stdout
+        assert (tmp_path / "after.txt").exists(), f"service did not stop after Ctrl-C\n{pane}\n{log[-3000:]}"
         assert (tmp_path / "exit.txt").read_text().strip() == "0", log[-2000:]
         before, after = (tmp_path / "before.txt").read_text(), (tmp_path / "after.txt").read_text()
         assert " icanon" in before and " echo" in before

@@ -73,7 +73,7 @@ class KeyboardPlugin:
         with self._lock:
             if self._fd is not None and self._saved is not None:
                 try:
-                    termios.tcsetattr(self._fd, termios.TCSADRAIN, self._saved)
+                    termios.tcsetattr(self._fd, termios.TCSANOW, self._saved)  # never wait on output
                 except termios.error:
                     pass
                 self._saved = None
