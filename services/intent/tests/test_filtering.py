@@ -123,3 +123,43 @@ def test_pipeline_rate_release_and_ownership():
     assert d.changed and not d.state.active
     assert pipe.poll(2.0) is None
     assert pipe.poll(2.8) is not None  # idle re-send at 1 Hz
+
+
+def test_any_valid_stream_gives_valid_direction_messages():
+    """Property: whatever valid samples arrive, every decision is a valid DirectionIntent."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent
+
+    finite = st.floats(-3.0, 3.0, allow_nan=False)
+    sample = st.one_of(
+        st.tuples(st.just("continuous"), st.lists(finite, min_size=2, max_size=3), st.sampled_from(["base", "screen"]),
+                  st.sampled_from(["normalized", "m/s"])),
+        st.tuples(st.just("discrete"), st.sampled_from(sorted(DIRECTION_VECTORS)), st.floats(0.0, 1.0)),
+        st.tuples(st.just("release")),
+    )
+    stream = st.lists(st.tuples(sample, st.floats(0.0, 0.7), st.sampled_from(["a", "b"])), max_size=60)
+
+    @settings(max_examples=60, deadline=None)
+    @given(stream, st.sampled_from(["named", "vector"]))
+    def run(items, output):
+        pipe = IntentPipeline(FilterSettings(output=output))
+        t = 0.0
+        for spec, dt, source in items:
+            t += dt
+            fields = {}
+            if spec[0] == "continuous":
+                fields = {"velocity": spec[1], "frame": spec[2], "units": spec[3]}
+            elif spec[0] == "discrete":
+                fields = {"direction": spec[1], "confidence": spec[2]}
+            for d in (pipe.feed(raw(spec[0], t, source=source, **fields), t), pipe.poll(t + dt / 2)):
+                if d is None:
+                    continue
+                s = d.state
+                DirectionIntent(stamp=t, seq=1, sender="t", active=s.active, source=d.source, direction=s.direction,
+                                vector=None if s.vector is None else np.asarray(s.vector), magnitude=s.magnitude,
+                                confidence=s.confidence)
+                assert not s.active or pipe.gates[d.source].state.active
+
+    run()
