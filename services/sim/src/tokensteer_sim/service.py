@@ -36,6 +36,9 @@ class Pending:
     step: int
     sent: float
     deadline: float
+    """Monotonic clock."""
+    deadline_wall: float
+    """The same deadline on the wall clock (reported in hold events)."""
     exterior: np.ndarray
     wrist: np.ndarray
 
@@ -174,8 +177,9 @@ class SimService(Service):
         self._collect_replies(ep)
         mono = time.monotonic()
         if ep.pending is not None and mono > ep.pending.deadline:
-            self._watchdog(ep, "no valid chunk by the deadline")
+            deadline_wall = ep.pending.deadline_wall
             ep.pending = None
+            self._watchdog(ep, "no valid chunk by the deadline", deadline_wall)
         if not ep.actions and ep.pending is None and self.episode is ep:
             self._request_chunk(ep)
             return
@@ -199,7 +203,8 @@ class SimService(Service):
         self._token += 1
         token = self._token
         sent = time.monotonic()
-        ep.pending = Pending(token, env.step_count, sent, sent + self.settings.chunk_timeout_s, ext, wrist)
+        ep.pending = Pending(token, env.step_count, sent, sent + self.settings.chunk_timeout_s,
+                             time.time() + self.settings.chunk_timeout_s, ext, wrist)
         replies = self._replies
 
         def on_reply(reply: Any) -> None:  # zenoh thread: enqueue only
@@ -243,14 +248,16 @@ class SimService(Service):
             ep.first_images = (pending.exterior, pending.wrist)
             self.count("chunks")
 
-    def _watchdog(self, ep: Episode, reason: str) -> None:
+    def _watchdog(self, ep: Episode, reason: str, deadline_wall: float | None = None) -> None:
         """No valid fresh chunk: hold the arm for one control period (never replay the last chunk)."""
         ep.actions.clear()
         ep.chunk = None
         ep.holds += 1
         self.count("holds")
         if not ep.holding:
-            self.publish(self.keys.sim_events, self._event("hold", {"reason": reason[:200], "deadline_wall": time.time()}))
+            self.publish(self.keys.sim_events, self._event("hold", {
+                "reason": reason[:200], "noticed_wall": time.time(),
+                "deadline_wall": deadline_wall if deadline_wall is not None else time.time()}))
         ep.holding = True
         if not self.settings.real_time:
             self._control_step(ep, None)
