@@ -116,3 +116,82 @@ def router(listen: Annotated[str, typer.Option(help="Endpoint to listen on.")] =
     from .router import run_router
 
     raise typer.Exit(run_router([listen]))
+
+
+@app.command()
+def collect(
+    root: Annotated[Path, typer.Option(help="Dataset directory to create (must not exist).")] = Path("runs/demos"),
+    block_bowl: Annotated[int, typer.Option(help="Successful block_bowl episodes (expert picks a random block).")] = 250,
+    language_blocks: Annotated[int, typer.Option(help="Successful language_blocks episodes.")] = 200,
+    scattered_blocks: Annotated[int, typer.Option(help="Successful scattered_blocks episodes.")] = 50,
+    image_size: Annotated[int, typer.Option(help="Square resolution of both cameras.")] = 64,
+    workers: Annotated[int, typer.Option(help="Parallel sim processes.")] = 1,
+    minutes: Annotated[Optional[float], typer.Option(help="Stop cleanly after this many minutes.")] = None,
+) -> None:
+    """Record scripted-expert demonstrations (perturbed, relabelled) as a LeRobotDataset."""
+    from .embedded.collect import CollectConfig, collect as run_collect
+
+    counts = {"block_bowl": block_bowl, "language_blocks": language_blocks, "scattered_blocks": scattered_blocks}
+    cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
+                        workers=workers, time_budget_s=None if minutes is None else minutes * 60)
+    typer.echo(json.dumps(run_collect(cfg, report=typer.echo), indent=2))
+
+
+@app.command()
+def train(
+    data: Annotated[Path, typer.Option(help="Dataset directory written by `tokensteer collect`.")] = Path("runs/demos"),
+    out: Annotated[Path, typer.Option(help="Run directory; an existing one is resumed.")] = Path("runs/train"),
+    seed: Annotated[int, typer.Option(help="Seed (weights, split, batches).")] = 0,
+    steps: Annotated[int, typer.Option(help="Optimiser steps (the cosine schedule spans them).")] = 8000,
+    batch_size: Annotated[int, typer.Option(help="Frames per step.")] = 32,
+    lr: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 1e-3,
+    eval_every: Annotated[int, typer.Option(help="Steps between validation, checkpoint and loss plot.")] = 250,
+    patience: Annotated[int, typer.Option(help="Early stopping: validations without improvement.")] = 10,
+    fast_vocab: Annotated[int, typer.Option(help="FAST BPE vocabulary size.")] = 512,
+    width: Annotated[int, typer.Option(help="Gemma width.")] = 128,
+    depth: Annotated[int, typer.Option(help="Gemma layers.")] = 4,
+    mlp_dim: Annotated[int, typer.Option(help="Gemma MLP width.")] = 256,
+    patch_size: Annotated[int, typer.Option(help="SigLIP patch size in pixels.")] = 16,
+    shift: Annotated[int, typer.Option(help="Random image shift augmentation (pixels).")] = 3,
+    threads: Annotated[int, typer.Option(help="torch CPU threads.")] = 1,
+    minutes: Annotated[Optional[float], typer.Option(help="Stop (everything saved, resumable) after this many minutes.")] = None,
+) -> None:
+    """Fit the FAST tokenizer and train the tiny pi0-FAST on the demonstrations (resumable)."""
+    from .embedded.train import TrainConfig, train as run_train
+
+    cfg = TrainConfig(data=data, out=out, seed=seed, steps=steps, batch_size=batch_size, lr=lr, eval_every=eval_every,
+                      patience=patience, fast_vocab=fast_vocab, width=width, depth=depth, mlp_dim=mlp_dim,
+                      patch_size=patch_size, shift=shift, threads=threads,
+                      time_budget_s=None if minutes is None else minutes * 60)
+    typer.echo(json.dumps(run_train(cfg, report=typer.echo), indent=2))
+
+
+@app.command("eval")
+def eval_(
+    checkpoint: Annotated[Path, typer.Option(help="Trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/).")] = Path("services/policy/src/tokensteer_policy/embedded"),
+    seeds: Annotated[int, typer.Option(help="Held-out seeds per task (language_blocks: split over its instructions).")] = 40,
+    steer_seeds: Annotated[int, typer.Option(help="Steered block_bowl seeds per direction (0: none).")] = 20,
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks for autonomous runs.")] = "block_bowl,language_blocks,scattered_blocks",
+    language_seeds: Annotated[Optional[int], typer.Option(help="Seeds per language_blocks instruction.")] = None,
+    execute: Annotated[int, typer.Option(help="Actions executed per chunk.")] = 8,
+    max_steps: Annotated[int, typer.Option(help="Control steps per episode.")] = 300,
+    grammar: Annotated[bool, typer.Option(help="Grammar-constrained decoding.")] = True,
+    sample: Annotated[bool, typer.Option(help="Sample free tokens (else greedy).")] = False,
+    temperature: Annotated[float, typer.Option(help="Sampling temperature.")] = 1.0,
+    top_p: Annotated[float, typer.Option(help="Sampling top-p.")] = 1.0,
+    w: Annotated[int, typer.Option(help="Steering window width (tokens).")] = 2,
+    b: Annotated[int, typer.Option(help="Steering window start (tokens).")] = 0,
+    magnitude: Annotated[float, typer.Option(help="Steering speed (m/s).")] = 1.0,
+    steer_s: Annotated[float, typer.Option(help="Seconds of steering at the episode start.")] = 1.0,
+    workers: Annotated[int, typer.Option(help="Parallel processes.")] = 1,
+    out: Annotated[Optional[Path], typer.Option(help="Directory for eval.json and episodes.jsonl.")] = None,
+) -> None:
+    """Run the embedded policy closed-loop in the sim: success, failure modes, picks, SIR, latency."""
+    from .embedded.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig(checkpoint=checkpoint, seeds=seeds, steer_seeds=steer_seeds,
+                     tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), language_seeds=language_seeds,
+                     execute=execute, max_steps=max_steps, grammar=grammar, sampling="sample" if sample else "greedy",
+                     temperature=temperature, top_p=top_p, w=w, b=b, magnitude=magnitude, steer_s=steer_s,
+                     workers=workers, out=out)
+    typer.echo(json.dumps(evaluate(cfg, report=typer.echo)["results"], indent=2))

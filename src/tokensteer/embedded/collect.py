@@ -1,0 +1,224 @@
+"""Scripted demonstrations -> a LeRobotDataset (LeRobot's own writer, images stored as PNG frames).
+
+Perturbations that teach recovery (DART-style): the executed action is the expert's action plus
+temporally correlated noise on the joint velocities, while the *label* written to the dataset is
+the expert's clean action at the perturbed state; the arm starts from a jittered home pose; the
+light intensities are jittered per episode. Only successful episodes are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+import numpy as np
+
+FPS = 15
+IMAGE_KEYS = ("observation.images.exterior", "observation.images.wrist")
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+EXECUTED_KEY = "action_executed"
+EPISODES_FILE = "tokensteer_episodes.jsonl"
+"""Per-episode facts (task, seed, picked block, noise) next to the LeRobot files."""
+TRAIN_SEED_BASE = 1_000_000
+"""Demonstration seeds start here, far from the evaluation seeds (0, 1, 2, ...)."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to record."""
+
+    root: Path
+    """Dataset directory (must not exist yet)."""
+    episodes: dict[str, int] = field(default_factory=lambda: {"block_bowl": 600, "language_blocks": 600, "scattered_blocks": 200})
+    """Successful episodes per task."""
+    image_size: int = 64
+    """Square camera resolution (both cameras)."""
+    noise: tuple[float, ...] = (0.0, 0.03, 0.06, 0.1)
+    """Per-episode joint-velocity noise scale (rad/s), drawn uniformly from these."""
+    noise_corr: float = 0.8
+    """AR(1) correlation of the injected noise from one step to the next."""
+    pose_jitter: float = 0.08
+    """Uniform +- jitter of the start joint positions around home (rad)."""
+    light_jitter: float = 0.25
+    """Uniform +- relative jitter of every light's diffuse intensity."""
+    max_steps: int = 400
+    workers: int = 1
+    time_budget_s: float | None = None
+    """Stop cleanly (dataset finalised) after this many seconds, whatever has been kept."""
+    seed_base: int = TRAIN_SEED_BASE
+    repo_id: str = "tokensteer/embedded_demos"
+
+    def __post_init__(self) -> None:
+        from tokensteer_sim.tasks import task_names
+
+        unknown = sorted(set(self.episodes) - set(task_names()))
+        if unknown:
+            raise ValueError(f"unknown tasks {unknown}; registered: {task_names()}")
+        if not 8 <= self.image_size <= 256:
+            raise ValueError("image_size must be within 8..256")
+        if any(n < 0 for n in self.noise) or not 0 <= self.noise_corr < 1:
+            raise ValueError("noise scales must be >= 0 and noise_corr in [0, 1)")
+
+
+@dataclass
+class Episode:
+    task: str
+    seed: int
+    instruction: str
+    exterior: np.ndarray
+    wrist: np.ndarray
+    state: np.ndarray
+    action: np.ndarray
+    executed: np.ndarray
+    info: dict
+
+
+_ENVS: dict = {}
+
+
+def _env(task: str, size: int):
+    from tokensteer_sim.env import SimEnv
+
+    key = (task, size)
+    if key not in _ENVS:
+        _ENVS[key] = SimEnv(task, size, size, render=True)
+        _ENVS[key].base_light = _ENVS[key].model.light_diffuse.copy()
+    return _ENVS[key]
+
+
+def state_vector(frame) -> np.ndarray:
+    """Joint positions + gripper closure: the policy's 8-D proprioception."""
+    return np.concatenate([frame.state.q, [frame.state.gripper]]).astype(np.float32)
+
+
+def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
+    """One perturbed expert episode; None when the expert failed under the perturbation."""
+    import mujoco
+    from tokensteer_proto import robot
+
+    env = _env(task, cfg.image_size)
+    rng = np.random.default_rng([seed, 7])
+    env.model.light_diffuse[:] = env.base_light * rng.uniform(1 - cfg.light_jitter, 1 + cfg.light_jitter, (len(env.base_light), 1))
+    env.reset(seed)
+    q0 = robot.HOME_Q + rng.uniform(-cfg.pose_jitter, cfg.pose_jitter, 7)
+    env.physics.set_arm(q0)
+    mujoco.mj_forward(env.model, env.physics.data)
+    env.task.ee_path = [env.physics.tool_pos]
+    sigma = float(rng.choice(cfg.noise))
+    expert = env.expert()
+    frame = env.frame()
+    ext, wri, st, act, exe = [], [], [], [], []
+    noise = np.zeros(7)
+    k = np.sqrt(1 - cfg.noise_corr**2)
+    ok = False
+    for _ in range(cfg.max_steps):
+        a = np.asarray(expert.act(env.physics), dtype=np.float64)
+        noise = cfg.noise_corr * noise + k * sigma * rng.standard_normal(7)
+        executed = a.copy()
+        executed[:7] = np.clip(a[:7] + noise, -0.99, 0.99)
+        ext.append(frame.exterior)
+        wri.append(frame.wrist)
+        st.append(state_vector(frame))
+        act.append(a.astype(np.float32))
+        exe.append(executed.astype(np.float32))
+        frame = env.step(executed)
+        if env.success():
+            ok = True
+            break
+        if expert.done:
+            break
+    if not ok:
+        return None
+    info = {k: v for k, v in env.info().items()}
+    info.update(noise=sigma, steps=len(act))
+    return Episode(task, seed, env.instruction, np.stack(ext), np.stack(wri), np.stack(st), np.stack(act), np.stack(exe), info)
+
+
+def features(size: int) -> dict:
+    img = {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
+    vec = {"dtype": "float32", "shape": (8,), "names": [f"joint_{i}" for i in range(1, 8)] + ["gripper"]}
+    return {IMAGE_KEYS[0]: img, IMAGE_KEYS[1]: dict(img), STATE_KEY: dict(vec), ACTION_KEY: dict(vec), EXECUTED_KEY: dict(vec)}
+
+
+def _work(args: tuple[str, int, CollectConfig]) -> Episode | None:
+    return record_episode(*args)
+
+
+class _Scheduler:
+    """Hands out (task, seed) jobs for tasks that still need episodes, a bounded number in flight."""
+
+    def __init__(self, cfg: CollectConfig) -> None:
+        self.cfg = cfg
+        self.next_seed = {t: cfg.seed_base + 100_000 * j for j, t in enumerate(cfg.episodes)}
+        self.in_flight = {t: 0 for t in cfg.episodes}
+
+    def next_job(self, done: dict[str, int]) -> tuple[str, int] | None:
+        need = {t: n - done[t] - self.in_flight[t] for t, n in self.cfg.episodes.items()}
+        task = max(need, key=lambda t: need[t])
+        if need[task] <= 0:
+            return None
+        seed = self.next_seed[task]
+        self.next_seed[task] += 1
+        self.in_flight[task] += 1
+        return task, seed
+
+
+def collect(cfg: CollectConfig, report=print) -> dict:
+    """Record `cfg.episodes` successful episodes per task; returns a summary (counts, time)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    t0 = time.perf_counter()
+    ds = LeRobotDataset.create(cfg.repo_id, FPS, features(cfg.image_size), root=cfg.root, robot_type="panda",
+                               use_videos=False, image_writer_threads=0)
+    done = {t: 0 for t in cfg.episodes}
+    tried = {t: 0 for t in cfg.episodes}
+    frames = 0
+    total = sum(cfg.episodes.values())
+    sched = _Scheduler(cfg)
+    meta = (Path(cfg.root) / EPISODES_FILE).open("w")
+    pool = ProcessPoolExecutor(cfg.workers) if cfg.workers > 1 else None
+    pending: list = []
+    try:
+        while sum(done.values()) < total:
+            if cfg.time_budget_s is not None and time.perf_counter() - t0 > cfg.time_budget_s:
+                report(f"[collect] time budget of {cfg.time_budget_s:.0f} s reached")
+                break
+            while len(pending) < max(1, 3 * cfg.workers):
+                job = sched.next_job(done)
+                if job is None:
+                    break
+                pending.append((job, pool.submit(_work, (*job, cfg)) if pool else None))
+            if not pending:
+                break
+            (task, seed), fut = pending.pop(0)
+            ep = fut.result() if pool else record_episode(task, seed, cfg)
+            sched.in_flight[task] -= 1
+            tried[task] += 1
+            if tried[task] > 3 * cfg.episodes[task] + 20 and done[task] < tried[task] // 2:
+                raise RuntimeError(f"the {task} expert fails too often under the perturbations ({done[task]}/{tried[task]})")
+            if ep is None:
+                continue
+            for i in range(len(ep.action)):
+                ds.add_frame({IMAGE_KEYS[0]: ep.exterior[i], IMAGE_KEYS[1]: ep.wrist[i], STATE_KEY: ep.state[i],
+                              ACTION_KEY: ep.action[i], EXECUTED_KEY: ep.executed[i], "task": ep.instruction})
+            ds.save_episode()
+            frames += len(ep.action)
+            meta.write(json.dumps({"episode_index": sum(done.values()), "task": ep.task, "seed": ep.seed,
+                                   "instruction": ep.instruction, **ep.info}) + "\n")
+            meta.flush()
+            done[ep.task] += 1
+            n = sum(done.values())
+            if n % 25 == 0 or n == total:
+                report(f"[collect] {n}/{total} episodes, {frames} frames, {time.perf_counter() - t0:.0f} s, kept {done}, tried {tried}")
+    finally:
+        meta.close()
+        ds.finalize()
+        if pool:
+            pool.shutdown(cancel_futures=True)
+    summary = {"episodes": done, "tried": tried, "frames": frames, "seconds": round(time.perf_counter() - t0, 1),
+               "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
+    (Path(cfg.root) / "tokensteer_collect.json").write_text(json.dumps(summary, indent=2))
+    return summary

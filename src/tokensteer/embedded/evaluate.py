@@ -1,0 +1,271 @@
+"""Closed-loop evaluation of a trained embedded policy in the sim, in-process.
+
+Like the DROID runtime: every `execute` steps the policy decodes a chunk (the steering decoder
+over the LeRobot backend, grammar constraint on by default), the first `execute` actions are run
+open loop (clipped to [-1, 1] as the DROID runtime clips), and an invalid chunk is never run: the
+arm holds one step and the policy is asked again. Steered mode forces the first `w` action tokens
+(from `b`) to the kinematics library's steering tokens for the direction of a chosen block, for the
+first `steer_s` seconds of the episode.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .collect import state_vector
+
+DIRECTIONS = ("forward", "back", "left", "right")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate."""
+
+    checkpoint: Path
+    """A directory with checkpoint/, text_tokenizer/, fast_tokenizer/ (what `train` writes as best/)."""
+    seeds: int = 40
+    """Held-out seeds 0..seeds-1 per (task, instruction) for autonomous runs."""
+    steer_seeds: int = 20
+    """Seeds per direction for steered block_bowl runs (0 to skip)."""
+    tasks: tuple[str, ...] = ("block_bowl", "language_blocks", "scattered_blocks")
+    language_seeds: int | None = None
+    """Seeds per language_blocks instruction (default: seeds // 4)."""
+    execute: int = 8
+    """Actions executed per chunk before re-querying."""
+    max_steps: int = 300
+    grammar: bool = True
+    sampling: str = "greedy"
+    temperature: float = 1.0
+    top_p: float = 1.0
+    w: int = 2
+    b: int = 0
+    magnitude: float = 1.0
+    steer_s: float = 1.0
+    image_size: int = 64
+    workers: int = 1
+    out: Path | None = None
+    """Where to write eval.json (and per-episode rows)."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.execute <= 10:
+            raise ValueError("execute must be within 1..10 (the horizon)")
+        if self.sampling not in ("greedy", "sample"):
+            raise ValueError("sampling must be greedy or sample")
+
+
+@dataclass
+class Runner:
+    """The policy (backend + decoder + codec) and the envs of one process."""
+
+    cfg: EvalConfig
+    envs: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        import torch
+        from tokensteer_kinematics import SteeringSpec
+        from tokensteer_policy.codec import ActionCodec
+        from tokensteer_policy.lerobot_backend import Pi0FastModel, load_policy
+        from tokensteer_proto.fast import FastTokenizer
+        from tokensteer_proto.messages import NormStats
+        from tokensteer_proto.normalize import Normalizer
+
+        torch.set_num_threads(1)
+        root = Path(self.cfg.checkpoint)
+        self.policy = load_policy(root / "checkpoint", root / "text_tokenizer", root / "fast_tokenizer", device="cpu")
+        stats = json.loads((root / "checkpoint" / "stats.json").read_text())
+        st, ac = stats["observation.state"], stats["action"]
+        self.model = Pi0FastModel(self.policy, layout="training", state_q01=np.array(st["q01"]), state_q99=np.array(st["q99"]))
+        norm = Normalizer("quantile", NormStats(q01=np.array(ac["q01"]), q99=np.array(ac["q99"])), 8)
+        self.codec = ActionCodec(self.policy.action_tokenizer, 10, 8, norm)
+        self.grammar = self.codec.grammar() if self.cfg.grammar else None
+        self.steer_spec = SteeringSpec("embedded", 10, 8, 15.0, norm, FastTokenizer.load(root / "fast_tokenizer"))
+
+    def env(self, task: str):
+        from tokensteer_sim.env import SimEnv
+
+        if task not in self.envs:
+            self.envs[task] = SimEnv(task, self.cfg.image_size, self.cfg.image_size, render=True)
+        return self.envs[task]
+
+    def observation(self, env, frame, step: int):
+        from tokensteer_proto.messages import Observation
+
+        return Observation.now("eval", step, episode_id="eval", step=step, exterior_image=frame.exterior,
+                               wrist_image=frame.wrist, joint_position=frame.state.q,
+                               gripper_position=float(np.clip(frame.state.gripper, 0, 1)), instruction=env.instruction)
+
+    def steering_ids(self, direction: str, env) -> list[int]:
+        from tokensteer_kinematics.steering import encode_chunk, steering_chunk
+
+        chunk, _ = steering_chunk(direction, None, self.cfg.magnitude, env.physics.arm_state().q,
+                                  float(env.physics.gripper_cmd), self.steer_spec)
+        return encode_chunk(chunk, self.steer_spec).tolist()
+
+    def episode(self, task: str, seed: int, instruction: str | None = None, steer: str | None = None) -> dict[str, Any]:
+        from tokensteer_policy.decoder import Sampling, decode
+
+        cfg = self.cfg
+        env = self.env(task)
+        frame = env.reset(seed, instruction)
+        sampling = Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed) if cfg.sampling == "sample" else Sampling()
+        targets = _targets(env)
+        rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in targets}
+        reached = False
+        decode_ms, n_tokens, invalid, clipped, steered_tokens, chunks = [], [], Counter(), 0, 0, 0
+        t0 = time.perf_counter()
+        step = 0
+        success = False
+        while step < cfg.max_steps:
+            steering = steer is not None and step / 15.0 < cfg.steer_s
+            ids = self.steering_ids(steer, env) if steering else []
+            r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
+                       w=cfg.w if steering else 0, sampling=sampling, max_len=120, constraint=self.grammar)
+            chunks += 1
+            decode_ms.append(r.total_ms)
+            ok, why = r.well_formed
+            dec = self.codec.decode(r.action_fast_ids) if ok else None
+            n_tokens.append(len(r.action_fast_ids))
+            steered_tokens += int(r.forced.sum())
+            if dec is None or not dec.valid:
+                invalid[why or dec.reason] += 1
+                frame = env.step(None)
+                step += 1
+                continue
+            for a in dec.actions[: cfg.execute]:
+                clipped += int(np.any(np.abs(a) > 1.0))
+                frame = env.step(np.clip(a, -1.0, 1.0))
+                step += 1
+                reached = reached or _near(env, targets)
+                if env.success():
+                    success = True
+                    break
+            if success:
+                break
+        wall = time.perf_counter() - t0
+        info = env.info()
+        picked = info.get("picked")
+        holding = picked is not None and env.physics.grasped(env.task.geoms[picked])
+        if success:
+            mode = "success"
+        elif picked is None:
+            lifted = any(env.physics.data.body(n).xpos[2] > rest_z[n] + 0.02 for n in targets)
+            mode = "failed_grasp" if (reached or lifted) else "never_reached"
+        else:
+            mode = "timeout" if holding else "dropped"
+        if mode != "success" and sum(invalid.values()) > chunks // 2:
+            mode = "invalid_chunk"
+        return {"task": task, "seed": seed, "instruction": env.instruction, "steer": steer, "success": success,
+                "mode": mode, "steps": step, "picked": picked, "picked_direction": _direction_of(env, picked),
+                "target": info.get("target"), "chunks": chunks, "invalid": dict(invalid), "clipped_actions": clipped,
+                "decode_ms": decode_ms, "tokens": n_tokens, "steered_tokens": steered_tokens, "wall_s": wall}
+
+
+def _targets(env) -> list[str]:
+    target = env.info().get("target")
+    return [target] if target else list(env.task.blocks)
+
+
+def _near(env, targets: list[str]) -> bool:
+    tool = env.physics.tool_pos
+    return any(np.linalg.norm(env.physics.data.body(n).xpos[:2] - tool[:2]) < 0.03 and tool[2] < 0.08 for n in targets)
+
+
+def _direction_of(env, block: str | None) -> str | None:
+    where = getattr(env.task, "direction_of", None)
+    return where.get(block) if (where and block) else None
+
+
+_RUNNER: Runner | None = None
+
+
+def _job(args: tuple[EvalConfig, str, int, str | None, str | None]) -> dict:
+    global _RUNNER
+    cfg, task, seed, instruction, steer = args
+    if _RUNNER is None:
+        _RUNNER = Runner(cfg)
+    return _RUNNER.episode(task, seed, instruction, steer)
+
+
+def jobs(cfg: EvalConfig) -> list[tuple]:
+    from tokensteer_sim.tasks import make_task
+
+    out = []
+    for task in cfg.tasks:
+        if task == "language_blocks":
+            n = cfg.language_seeds or max(1, cfg.seeds // 4)
+            out += [(cfg, task, s, ins, None) for ins in make_task(task).instructions for s in range(n)]
+        else:
+            out += [(cfg, task, s, None, None) for s in range(cfg.seeds)]
+    if cfg.steer_seeds:
+        # steered seeds are offset so they do not reuse the autonomous ones
+        out += [(cfg, "block_bowl", 10_000 + s, None, d) for d in DIRECTIONS for s in range(cfg.steer_seeds)]
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per task / instruction / steered direction: success, failure modes, picks, latency."""
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        key = f"{r['task']} | {r['instruction']}" + (f" | steer {r['steer']}" if r["steer"] else "")
+        groups.setdefault(key, []).append(r)
+    out = {}
+    for key, rs in groups.items():
+        g = {"episodes": len(rs), "success": sum(r["success"] for r in rs) / len(rs),
+             "modes": dict(Counter(r["mode"] for r in rs)),
+             "invalid_chunks": sum(sum(r["invalid"].values()) for r in rs), "chunks": sum(r["chunks"] for r in rs),
+             "clipped_actions": sum(r["clipped_actions"] for r in rs)}
+        if rs[0]["task"] == "block_bowl":
+            g["picked_direction"] = dict(Counter(str(r["picked_direction"]) for r in rs))
+        if rs[0]["steer"]:
+            d = rs[0]["steer"]
+            g["SIR"] = sum(r["picked_direction"] == d for r in rs) / len(rs)
+            g["steered_success"] = sum(r["success"] and r["picked_direction"] == d for r in rs) / len(rs)
+            g["steered_token_fraction"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(sum(r["tokens"]) for r in rs))
+        if rs[0]["task"] == "language_blocks":
+            g["picked_target"] = sum(r["picked"] == r["target"] for r in rs) / len(rs)
+        out[key] = g
+    ms = np.concatenate([r["decode_ms"] for r in rows]) if rows else np.zeros(1)
+    steps = sum(r["steps"] for r in rows)
+    wall = sum(r["wall_s"] for r in rows)
+    out["latency"] = {"decode_ms_median": float(np.median(ms)), "decode_ms_p90": float(np.percentile(ms, 90)),
+                      "decodes": int(ms.size), "real_time_factor": (steps / 15.0) / max(wall, 1e-9),
+                      "tokens_mean": float(np.mean(np.concatenate([r["tokens"] for r in rows]))) if rows else 0.0}
+    return out
+
+
+def evaluate(cfg: EvalConfig, report=print) -> dict:
+    todo = jobs(cfg)
+    rows = []
+    t0 = time.perf_counter()
+    if cfg.workers > 1:
+        with ProcessPoolExecutor(cfg.workers) as pool:
+            for r in pool.map(_job, todo):
+                rows.append(r)
+                _progress(report, rows, len(todo), t0)
+    else:
+        for j in todo:
+            rows.append(_job(j))
+            _progress(report, rows, len(todo), t0)
+    summary = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+               "results": summarise(rows), "wall_s": round(time.perf_counter() - t0, 1)}
+    if cfg.out:
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
+        (Path(cfg.out) / "eval.json").write_text(json.dumps(summary, indent=2))
+        with (Path(cfg.out) / "episodes.jsonl").open("w") as f:
+            for r in rows:
+                f.write(json.dumps({k: v for k, v in r.items() if k != "decode_ms"}) + "\n")
+    return summary
+
+
+def _progress(report, rows, total, t0) -> None:
+    r = rows[-1]
+    report(f"[eval] {len(rows)}/{total} {r['task']} seed {r['seed']} steer={r['steer']} -> {r['mode']} "
+           f"picked {r['picked_direction'] or r['picked']} ({r['steps']} steps, {time.perf_counter() - t0:.0f} s)")

@@ -1,0 +1,377 @@
+"""Train the embedded π0-FAST: LeRobot's `PI0FastPytorch` at a tiny size, next-token loss on FAST chunks.
+
+Steps: load the demonstrations, compute quantile statistics (actions and state), normalise the
+label chunks to [-1, 1], fit the project's FAST tokenizer on them, build the text tokenizer and
+the tiny policy with the policy package's factory, then train with AdamW on LeRobot's own
+training forward (`PI0FastPytorch.forward`), token layout = the backend's `training` layout:
+prompt `[BOS] Task: ..., State: ...;\\n` (bidirectional) and the causal block
+`[BOS, Action, :, FAST..., |, EOS]`.
+
+The run directory holds `last.pt` (model + optimiser + RNG + history: resumable), the loss curve
+`loss.png`, `history.json`, and `best/` - the best-validation checkpoint in the layout the policy
+service loads (`checkpoint/` = save_pretrained + arch + stats.json, `text_tokenizer/`, `fast_tokenizer/`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+HORIZON, ACTION_DIM = 10, 8
+IMAGE_FEATURES = ("observation.images.exterior_image_1_left", "observation.images.wrist_image_left")
+"""Policy input names (the backend maps two image inputs to the exterior and wrist cameras, in order)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run."""
+
+    data: Path
+    """Dataset directory written by `tokensteer collect`."""
+    out: Path
+    """Run directory (resumes when it holds `last.pt`)."""
+    seed: int = 0
+    steps: int = 12_000
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup: int = 300
+    eval_every: int = 250
+    patience: int = 10
+    """Early stopping: evaluations without a new best validation loss."""
+    val_fraction: float = 0.05
+    """Fraction of episodes held out for validation."""
+    val_batches: int = 8
+    fast_vocab: int = 512
+    fast_scale: float = 10.0
+    width: int = 128
+    depth: int = 4
+    mlp_dim: int = 384
+    num_heads: int = 4
+    head_dim: int = 32
+    vocab_size: int = 1024
+    vision_width: int = 64
+    vision_depth: int = 2
+    vision_mlp: int = 128
+    patch_size: int = 16
+    shift: int = 3
+    """Random image translation (pixels) for augmentation; 0 turns it off."""
+    threads: int = 1
+    time_budget_s: float | None = None
+    """Stop (saving everything) after this much wall time in this invocation."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.eval_every < 1:
+            raise ValueError("steps, batch_size and eval_every must be >= 1")
+        if not 0 < self.val_fraction < 0.5:
+            raise ValueError("val_fraction must be in (0, 0.5)")
+
+    def arch(self, image_size: int):
+        from tokensteer_policy.tiny import TinyArch
+
+        return TinyArch(width=self.width, depth=self.depth, mlp_dim=self.mlp_dim, num_heads=self.num_heads,
+                        num_kv_heads=1, head_dim=self.head_dim, vocab_size=self.vocab_size,
+                        vision_width=self.vision_width, vision_depth=self.vision_depth, vision_heads=2,
+                        vision_mlp=self.vision_mlp, image_size=image_size, patch_size=self.patch_size)
+
+
+@dataclass
+class Encoded:
+    """Token tensors for every frame (padded), ready to batch."""
+
+    prompt: np.ndarray
+    prompt_mask: np.ndarray
+    block: np.ndarray
+    block_mask: np.ndarray
+    n_fast: np.ndarray
+    """FAST tokens per chunk."""
+
+
+@dataclass
+class History:
+    step: list[int] = field(default_factory=list)
+    train: list[float] = field(default_factory=list)
+    val: list[float] = field(default_factory=list)
+    best_val: float = math.inf
+    best_step: int = 0
+    since_best: int = 0
+    wall_s: float = 0.0
+
+
+def build_policy_files(cfg: TrainConfig, out: Path, norm_chunks: np.ndarray, stats: dict, image_size: int):
+    """Fit FAST, write tokenizers, build the tiny policy; returns (policy, arch, fast tokenizer)."""
+    from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, TEXT_TOKENIZER_DIR, build_text_tokenizer, build_tiny_policy
+    from tokensteer_proto.fast import FastTokenizer
+
+    fast = FastTokenizer.fit(norm_chunks, scale=cfg.fast_scale, vocab_size=cfg.fast_vocab)
+    fast_dir = fast.save(out / FAST_TOKENIZER_DIR)
+    arch = cfg.arch(image_size)
+    text_dir = build_text_tokenizer(out / TEXT_TOKENIZER_DIR, arch.vocab_size, fast.vocab_size)
+    policy = _policy(arch, text_dir, fast_dir, cfg.seed)
+    (out / "stats.json").write_text(json.dumps(stats, indent=2))
+    return policy, arch, fast
+
+
+def _policy(arch, text_dir: Path, fast_dir: Path, seed: int):
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy
+    import torch
+    from tokensteer_policy.tiny import architecture, tiny_config
+
+    cfg = tiny_config(arch, text_dir, fast_dir, horizon=HORIZON, action_dim=ACTION_DIM, n_cameras=2)
+    feats = {k: PolicyFeature(FeatureType.VISUAL, (3, arch.image_size, arch.image_size)) for k in IMAGE_FEATURES}
+    feats["observation.state"] = cfg.input_features["observation.state"]
+    cfg.input_features = feats
+    torch.manual_seed(seed)
+    with architecture(arch):
+        return PI0FastPolicy(cfg)
+
+
+def encode_frames(model, fast, instructions: list[str], states: np.ndarray, norm_chunks: np.ndarray) -> Encoded:
+    """Prompt ids (the backend's own prompt builder) and causal action blocks for every frame."""
+    tok = model.tokenizer
+    vocab = model.vocab
+    cache: dict[tuple, list[int]] = {}
+    prompts = []
+    for ins, st in zip(instructions, states):
+        key = (ins, tuple(np.round(st, 6)))
+        if key not in cache:
+            cache[key] = [model.bos_id] + tok.encode(model.prompt(ins, st), add_special_tokens=False)
+        prompts.append(cache[key])
+    blocks, n_fast = [], []
+    eos = int(tok.eos_token_id)
+    for chunk in norm_chunks:
+        ids = fast.encode(chunk)
+        n_fast.append(len(ids))
+        blocks.append([*vocab.start_ids, *vocab.prefix_ids, *vocab.to_text(ids.tolist()), vocab.end_id, eos])
+    return Encoded(*_pad(prompts), *_pad(blocks), np.asarray(n_fast))
+
+
+def _pad(seqs: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    n = max(len(s) for s in seqs)
+    ids = np.zeros((len(seqs), n), dtype=np.int64)
+    mask = np.zeros((len(seqs), n), dtype=bool)
+    for i, s in enumerate(seqs):
+        ids[i, : len(s)] = s
+        mask[i, : len(s)] = True
+    return ids, mask
+
+
+class Batcher:
+    """Random batches of (images, prompt, action block) as torch tensors."""
+
+    def __init__(self, ext: np.ndarray, wri: np.ndarray, enc: Encoded, index: np.ndarray, shift: int, rng: np.random.Generator) -> None:
+        self.ext, self.wri, self.enc, self.index, self.shift, self.rng = ext, wri, enc, index, shift, rng
+
+    def _images(self, imgs: np.ndarray, augment: bool):
+        import torch
+
+        x = imgs
+        if augment and self.shift > 0:
+            s = self.shift
+            padded = np.pad(x, ((0, 0), (s, s), (s, s), (0, 0)), mode="edge")
+            dx, dy = self.rng.integers(0, 2 * s + 1, (2, len(x)))
+            x = np.stack([padded[i, dy[i]:dy[i] + x.shape[1], dx[i]:dx[i] + x.shape[2]] for i in range(len(x))])
+        t = torch.from_numpy(np.ascontiguousarray(x)).float().div_(255.0).permute(0, 3, 1, 2)
+        return t
+
+    def batch(self, rows: np.ndarray, augment: bool):
+        import torch
+
+        e = self.enc
+        pl = int(e.prompt_mask[rows].sum(1).max())
+        bl = int(e.block_mask[rows].sum(1).max())
+        return {
+            IMAGE_FEATURES[0]: self._images(self.ext[rows], augment),
+            IMAGE_FEATURES[1]: self._images(self.wri[rows], augment),
+            "tokens": torch.from_numpy(e.prompt[rows, :pl]),
+            "masks": torch.from_numpy(e.prompt_mask[rows, :pl]),
+            "block": torch.from_numpy(e.block[rows, :bl]),
+            "block_mask": torch.from_numpy(e.block_mask[rows, :bl]),
+        }
+
+    def sample(self, n: int):
+        return self.batch(self.rng.choice(self.index, n), augment=True)
+
+
+def loss_of(policy, batch) -> "torch.Tensor":
+    images, img_masks = policy._preprocess_images({k: batch[k] for k in IMAGE_FEATURES})  # noqa: SLF001
+    out = policy.model.forward(images, img_masks, batch["tokens"], batch["masks"], batch["block"], batch["block_mask"])
+    return out["loss"]
+
+
+def save_checkpoint(policy, arch, src: Path, dest: Path) -> Path:
+    """Write the loadable layout: dest/checkpoint (+arch, stats), dest/text_tokenizer, dest/fast_tokenizer."""
+    from tokensteer_policy.tiny import ARCH_FILE, FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR
+
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    policy.save_pretrained(tmp / "checkpoint")
+    (tmp / "checkpoint" / ARCH_FILE).write_text(json.dumps(asdict(arch), indent=2))
+    shutil.copy(src / "stats.json", tmp / "checkpoint" / STATS_FILE)
+    for d in (TEXT_TOKENIZER_DIR, FAST_TOKENIZER_DIR):
+        shutil.copytree(src / d, tmp / d)
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+    return dest
+
+
+def plot(history: History, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(history.step, history.train, label="train (running mean)")
+    ax.plot(history.step, history.val, label="validation")
+    ax.axvline(history.best_step, color="grey", ls=":", label=f"best {history.best_val:.3f} @ {history.best_step}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("next-token cross-entropy")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(cfg: TrainConfig, report=print) -> dict:
+    """Train (or resume) and return a summary."""
+    import torch
+    from tqdm import tqdm
+    from tokensteer_policy.lerobot_backend import Pi0FastModel
+    from tokensteer_proto.messages import NormStats
+    from tokensteer_proto.normalize import Normalizer
+
+    from .data import load_demos, quantile_stats
+
+    torch.set_num_threads(cfg.threads)
+    t_start = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    resume = last.is_file()
+    if resume:
+        saved_cfg = json.loads((out / "config.json").read_text())
+        for key in ("data", "seed", "fast_vocab", "width", "depth", "patch_size", "vocab_size"):
+            if str(saved_cfg[key]) != str(getattr(cfg, key)):
+                raise ValueError(f"{out} was started with {key}={saved_cfg[key]}, not {getattr(cfg, key)}")
+    else:
+        (out / "config.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}, indent=2))
+
+    demos = load_demos(cfg.data)
+    chunks = demos.chunks(HORIZON)
+    if resume:
+        stats = json.loads((out / "stats.json").read_text())
+    else:
+        stats = {"action": quantile_stats(demos.action), "observation.state": quantile_stats(demos.state)}
+        stats["action"]["q01"][-1], stats["action"]["q99"][-1] = 0.0, 1.0  # gripper: open/closed exactly +-1
+    norm = Normalizer("quantile", NormStats(q01=np.array(stats["action"]["q01"]), q99=np.array(stats["action"]["q99"])), ACTION_DIM)
+    norm_chunks = norm.normalize(chunks)
+    image_size = demos.exterior.shape[1]
+    if resume:
+        from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, TEXT_TOKENIZER_DIR
+        from tokensteer_proto.fast import FastTokenizer
+
+        fast = FastTokenizer.load(out / FAST_TOKENIZER_DIR)
+        arch = cfg.arch(image_size)
+        policy = _policy(arch, out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, cfg.seed)
+    else:
+        policy, arch, fast = build_policy_files(cfg, out, norm_chunks, stats, image_size)
+    st = stats["observation.state"]
+    model = Pi0FastModel(policy, state_q01=np.array(st["q01"]), state_q99=np.array(st["q99"]))
+    enc = encode_frames(model, fast, demos.instruction, demos.state, norm_chunks)
+    n_params = sum(p.numel() for p in policy.parameters())
+    report(f"[train] {len(demos)} frames, {len(set(demos.episode.tolist()))} episodes; FAST tokens/chunk mean "
+           f"{enc.n_fast.mean():.1f} p95 {np.percentile(enc.n_fast, 95):.0f} max {enc.n_fast.max()}; {n_params / 1e6:.2f} M parameters")
+
+    rng = np.random.default_rng(cfg.seed)
+    eps = np.unique(demos.episode)
+    val_eps = set(rng.choice(eps, max(1, int(len(eps) * cfg.val_fraction)), replace=False).tolist())
+    is_val = np.isin(demos.episode, list(val_eps))
+    batcher = Batcher(demos.exterior, demos.wrist, enc, np.flatnonzero(~is_val), cfg.shift, rng)
+    val_rows = np.random.default_rng(cfg.seed + 1).choice(np.flatnonzero(is_val), cfg.val_batches * cfg.batch_size)
+    val_batches = [batcher.batch(val_rows[i * cfg.batch_size:(i + 1) * cfg.batch_size], augment=False) for i in range(cfg.val_batches)]
+
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / cfg.warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / cfg.steps))))
+    hist = History()
+    step = 0
+    if resume:
+        ck = torch.load(last, weights_only=False)
+        policy.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        sched.load_state_dict(ck["sched"])
+        hist = History(**ck["history"])
+        step = ck["step"]
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        report(f"[train] resumed at step {step} (best val {hist.best_val:.4f} @ {hist.best_step})")
+
+    def evaluate() -> float:
+        policy.eval()
+        with torch.no_grad():
+            v = float(np.mean([loss_of(policy, b).item() for b in val_batches]))
+        policy.train()
+        return v
+
+    def save_state() -> None:
+        hist.wall_s += time.perf_counter() - t_mark[0]
+        t_mark[0] = time.perf_counter()
+        tmp = last.with_suffix(".tmp")
+        torch.save({"model": policy.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
+                    "history": asdict(hist), "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, tmp)
+        tmp.replace(last)
+        (out / "history.json").write_text(json.dumps(asdict(hist), indent=2))
+        if hist.step:
+            plot(hist, out / "loss.png")
+
+    t_mark = [time.perf_counter()]
+    policy.train()
+    running: list[float] = []
+    stopped = "steps"
+    bar = tqdm(total=cfg.steps, initial=step, desc="train", mininterval=10, dynamic_ncols=False, ncols=100)
+    while step < cfg.steps:
+        loss = loss_of(policy, batcher.sample(cfg.batch_size))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        step += 1
+        running.append(loss.item())
+        bar.update(1)
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            v = evaluate()
+            hist.step.append(step)
+            hist.train.append(float(np.mean(running)))
+            hist.val.append(v)
+            running = []
+            if v < hist.best_val:
+                hist.best_val, hist.best_step, hist.since_best = v, step, 0
+                save_checkpoint(policy, arch, out, out / "best")
+            else:
+                hist.since_best += 1
+            bar.set_postfix(train=f"{hist.train[-1]:.3f}", val=f"{v:.3f}", best=f"{hist.best_val:.3f}")
+            report(f"[train] step {step} train {hist.train[-1]:.4f} val {v:.4f} best {hist.best_val:.4f} @ {hist.best_step} "
+                   f"({hist.wall_s + time.perf_counter() - t_mark[0]:.0f} s)")
+            save_state()
+            if hist.since_best >= cfg.patience:
+                stopped = "early_stopping"
+                break
+            if cfg.time_budget_s is not None and time.perf_counter() - t_start > cfg.time_budget_s:
+                stopped = "time_budget"
+                break
+    bar.close()
+    save_state()
+    summary = {"stopped": stopped, "step": step, "best_val": hist.best_val, "best_step": hist.best_step,
+               "train_wall_s": round(hist.wall_s, 1), "frames": len(demos), "parameters": n_params,
+               "fast_tokens_mean": float(enc.n_fast.mean()), "checkpoint": str(out / "best")}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

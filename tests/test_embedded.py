@@ -1,0 +1,71 @@
+"""The embedded-policy pipeline: chunk building, job scheduling, summaries (fast); collect -> train -> eval (slow)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tokensteer.embedded.data import Demos
+
+
+def _demos(lengths):
+    n = sum(lengths)
+    ep = np.concatenate([np.full(k, i) for i, k in enumerate(lengths)])
+    act = np.arange(n * 8, dtype=np.float32).reshape(n, 8)
+    z = np.zeros((n, 4, 4, 3), np.uint8)
+    return Demos(z, z, np.zeros((n, 8), np.float32), act, ep, ["x"] * n, [])
+
+
+def test_chunks_stay_in_their_episode_and_pad_with_a_hold():
+    d = _demos([3, 5])
+    c = d.chunks(4)
+    assert c.shape == (8, 4, 8)
+    np.testing.assert_array_equal(c[0, :3], d.action[0:3])
+    # past the end of episode 0: zero joint velocity, last gripper command
+    np.testing.assert_array_equal(c[0, 3, :7], 0.0)
+    assert c[0, 3, 7] == d.action[2, 7]
+    np.testing.assert_array_equal(c[3], d.action[3:7])
+    assert c[7, 1:, 7].tolist() == [d.action[7, 7]] * 3
+
+
+def test_scheduler_never_over_asks():
+    from tokensteer.embedded.collect import CollectConfig, _Scheduler
+
+    cfg = CollectConfig(root="unused", episodes={"block_bowl": 2, "scattered_blocks": 1})
+    s = _Scheduler(cfg)
+    done = {"block_bowl": 0, "scattered_blocks": 0}
+    jobs = [s.next_job(done) for _ in range(4)]
+    assert sorted(j[0] for j in jobs[:3]) == ["block_bowl", "block_bowl", "scattered_blocks"]
+    assert jobs[3] is None
+    assert len({j[1] for j in jobs[:3]}) == 3
+
+
+def test_summary_counts_sir_and_modes():
+    from tokensteer.embedded.evaluate import summarise
+
+    row = dict(task="block_bowl", instruction="i", steer="left", success=True, mode="success", steps=10,
+               picked="b", picked_direction="left", target=None, chunks=2, invalid={}, clipped_actions=0,
+               decode_ms=[40.0, 50.0], tokens=[20, 20], steered_tokens=4, wall_s=1.0)
+    rows = [row, {**row, "success": False, "mode": "dropped", "picked_direction": "back"}]
+    s = summarise(rows)
+    g = s["block_bowl | i | steer left"]
+    assert g["SIR"] == 0.5 and g["modes"] == {"success": 1, "dropped": 1}
+    assert g["steered_token_fraction"] == pytest.approx(8 / 80)
+    assert s["latency"]["decode_ms_median"] == 45.0
+
+
+@pytest.mark.slow
+def test_collect_train_eval_end_to_end(tmp_path):
+    from tokensteer.embedded.collect import CollectConfig, collect
+    from tokensteer.embedded.evaluate import EvalConfig, evaluate
+    from tokensteer.embedded.train import TrainConfig, train
+
+    data = tmp_path / "demos"
+    summary = collect(CollectConfig(root=data, episodes={"block_bowl": 2, "scattered_blocks": 1}, image_size=32))
+    assert sum(summary["episodes"].values()) == 3
+    out = tmp_path / "run"
+    res = train(TrainConfig(data=data, out=out, steps=4, eval_every=2, val_batches=1, batch_size=4, fast_vocab=200,
+                            val_fraction=0.34, depth=1, width=64, mlp_dim=64, num_heads=2))
+    assert res["step"] == 4 and (out / "best" / "checkpoint" / "model.safetensors").is_file() and (out / "loss.png").is_file()
+    ev = evaluate(EvalConfig(checkpoint=out / "best", seeds=1, steer_seeds=1, tasks=("block_bowl",), max_steps=3, image_size=32))
+    assert ev["results"]["latency"]["decodes"] >= 5
