@@ -153,7 +153,8 @@ def test_any_valid_stream_gives_valid_direction_messages():
                 fields = {"velocity": spec[1], "frame": spec[2], "units": spec[3]}
             elif spec[0] == "discrete":
                 fields = {"direction": spec[1], "confidence": spec[2]}
-            for d in (pipe.feed(raw(spec[0], t, source=source, **fields), t), pipe.poll(t + dt / 2)):
+            for step in (lambda: pipe.feed(raw(spec[0], t, source=source, **fields), t), lambda: pipe.poll(t + dt / 2)):
+                d = step()
                 if d is None:
                     continue
                 s = d.state
