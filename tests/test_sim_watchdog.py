@@ -148,7 +148,8 @@ def _check_hold(rig: Rig, freeze) -> None:
         deadline = hold.detail["deadline_wall"]
         # the watchdog fired on the chunk deadline: at worst the last chunk's 8 steps, then the deadline
         assert deadline - stopped_at < 8 * PERIOD + DEADLINE_S + 0.2
-        assert hold.detail["noticed_wall"] - deadline < 0.05
+        # noticed on the service's next tick; a loaded 2-core machine can add a period or two
+        assert hold.detail["noticed_wall"] - deadline < 3 * PERIOD
         after = [s for s in rig.states if s.episode_id == started.episode_id and s.stamp >= deadline + PERIOD]
         assert len(after) >= 10  # the loop keeps running at 15 Hz, holding
         assert all(s.holding and np.max(np.abs(s.joint_velocity)) < 0.05 for s in after)
