@@ -95,15 +95,16 @@ class DecodeResult:
 
 def _stats(rows: torch.Tensor, action_idx: torch.Tensor, top_k: int) -> tuple[np.ndarray, ...]:
     """Entropy over the full vocabulary and over the action range, and the top-k, of the model's
-    own (unconstrained, temperature-1) distributions `rows` [n, V]."""
-    logp = torch.log_softmax(rows.double(), dim=-1)
+    own (unconstrained, temperature-1) distributions `rows` [n, V] (float32: plenty for nats)."""
+    z = rows.float()
+    logp = torch.log_softmax(z, dim=-1)
     p = logp.exp()
-    ent_full = -(p * torch.where(p > 0, logp, torch.zeros_like(logp))).sum(-1)
-    la = torch.log_softmax(logp[:, action_idx], dim=-1)
-    pa = la.exp()
-    ent_action = -(pa * torch.where(pa > 0, la, torch.zeros_like(la))).sum(-1)
+    ent_full = -(p * logp).sum(-1)
+    la = torch.log_softmax(z.index_select(1, action_idx.to(z.device)), dim=-1)
+    ent_action = -(la.exp() * la).sum(-1)
     top = torch.topk(logp, min(top_k, logp.shape[-1]), dim=-1)
-    return ent_action.numpy(), ent_full.numpy(), top.indices.numpy(), top.values.exp().numpy(), p
+    return (ent_action.double().cpu().numpy(), ent_full.double().cpu().numpy(), top.indices.cpu().numpy(),
+            top.values.exp().double().cpu().numpy(), p)
 
 
 def _choose(logits: torch.Tensor, sampling: Sampling, gen: torch.Generator | None) -> int:
@@ -277,9 +278,15 @@ def decode(
     if n:
         ent_a, ent_f, tops, topp, probs = _stats(torch.stack([rows[n_pre + i] for i in range(n)]), action_idx, top_k)
         masked = np.zeros(n)
-        for i in range(n):
-            if n_pre + i in masks:
-                masked[i] = max(0.0, 1.0 - float(probs[i, torch.from_numpy(masks[n_pre + i])].sum()))
+        held = [i for i in range(n) if n_pre + i in masks]
+        if held:  # probability kept by the constraint, gathered in one pass
+            r_idx = np.concatenate([np.full(masks[n_pre + i].size, i) for i in held])
+            c_idx = np.concatenate([masks[n_pre + i] for i in held])
+            dev = probs.device
+            kept = torch.zeros(n, dtype=probs.dtype, device=dev).index_add_(
+                0, torch.from_numpy(r_idx).to(dev), probs[torch.from_numpy(r_idx).to(dev), torch.from_numpy(c_idx).to(dev)])
+            kept = kept.double().cpu().numpy()
+            masked[held] = np.clip(1.0 - kept[held], 0.0, 1.0)
     else:
         ent_a = ent_f = masked = np.zeros(0)
         tops, topp = np.zeros((0, top_k), np.int64), np.zeros((0, top_k))
