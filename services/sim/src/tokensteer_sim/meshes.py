@@ -14,7 +14,9 @@ from pathlib import Path
 
 from tokensteer_proto.robot import PandaDescription
 
-CACHE_VERSION = 1
+CACHE_VERSION = 3
+CLUSTER_M = 0.008
+"""Vertex-clustering cell (m): the DAEs hold ~127k triangles, too many for CPU rendering; ~8 mm keeps the look at 224 px."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,7 @@ def _convert(dae: Path, out: Path) -> None:
     tmp.mkdir(parents=True, exist_ok=True)
     parts = []
     for i, (colour, meshes) in enumerate(sorted(by_colour.items())):
-        merged = trimesh.util.concatenate(meshes)
+        merged = _cluster(trimesh.util.concatenate(meshes), CLUSTER_M)
         if len(merged.faces) == 0:
             continue
         name = f"part{i}.obj"
@@ -67,3 +69,21 @@ def _convert(dae: Path, out: Path) -> None:
         import shutil
 
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _cluster(mesh, cell: float):
+    """Decimate by vertex clustering: snap vertices to a `cell` grid, merge, drop degenerate faces."""
+    import numpy as np
+    import trimesh
+
+    keys = np.round(mesh.vertices / cell).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((len(first), 3))
+    np.add.at(sums, inverse, mesh.vertices)
+    counts = np.bincount(inverse, minlength=len(first))[:, None]
+    faces = inverse[mesh.faces]
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces = np.unique(np.sort(faces[keep], axis=1), axis=0, return_index=True)[1]
+    faces = inverse[mesh.faces][keep][np.sort(faces)]
+    return trimesh.Trimesh(vertices=sums / counts, faces=faces, process=False)
