@@ -168,3 +168,14 @@ def test_bfloat16_loads_strictly_and_decodes_valid_chunks(tiny_ckpt, state_stats
     r = decode(lr, make_obs(31), max_len=30, force_prefix=False)
     ours = r.prefix_ids + r.text_ids
     assert ours == lr.lerobot_decode(make_obs(31), len(ours))[: len(ours)]
+
+
+def test_openpi_layout_equals_a_training_forward_without_the_second_bos(tiny_policy, state_stats, fast_tok, grammar):
+    """openpi's layout: no BOS before `Action:`; the prompt's last position predicts `Action`."""
+    m = model(tiny_policy, state_stats, "openpi")
+    assert m.vocab.start_ids == ()
+    obs = make_obs(8)
+    r = decode(m, obs, steering(fast_tok, 8), b=1, w=2, max_len=60, constraint=grammar, keep_logits=True)
+    block = [*r.prefix_ids, *r.text_ids]
+    ref = m.teacher_forced_logits(obs, block)  # row j predicts block[j+1]
+    torch.testing.assert_close(torch.stack(r.logits[1:]), ref[: len(block) - 1], atol=TOL, rtol=0)

@@ -211,16 +211,31 @@ def build_tiny_checkpoint(root: str | Path, arch: TinyArch = TinyArch(), *, seed
     fast_dir = fast.save(root / FAST_TOKENIZER_DIR)
     text_dir = build_text_tokenizer(root / TEXT_TOKENIZER_DIR, arch.vocab_size, fast.vocab_size)
     policy = build_tiny_policy(arch, text_dir, fast_dir, seed, horizon=horizon, action_dim=action_dim)
-    ckpt = root / "checkpoint"
-    policy.save_pretrained(ckpt)
-    (ckpt / ARCH_FILE).write_text(json.dumps(asdict(arch), indent=2))
     if stats is None:
         rng = np.random.default_rng(seed + 1)
-        q01 = rng.uniform(-1.5, -0.5, action_dim)
-        q99 = rng.uniform(0.5, 1.5, action_dim)
         stats = {
-            "action": {"q01": q01.tolist(), "q99": q99.tolist()},
+            "action": {"q01": rng.uniform(-1.5, -0.5, action_dim).tolist(), "q99": rng.uniform(0.5, 1.5, action_dim).tolist()},
             "observation.state": {"q01": [-2.8] * (action_dim - 1) + [0.0], "q99": [2.8] * (action_dim - 1) + [1.0]},
         }
-    (ckpt / STATS_FILE).write_text(json.dumps(stats, indent=2))
+    ckpt = save_checkpoint(policy, root / "checkpoint", arch, stats)
     return TinyCheckpoint(root=ckpt, text_tokenizer=text_dir, fast_tokenizer=fast_dir, arch=arch)
+
+
+def save_checkpoint(policy, directory: str | Path, arch: TinyArch | None, stats: dict, *, lerobot_processors: bool = True) -> Path:
+    """Save a (trained or random) PI0FastPolicy as a checkpoint the policy service loads:
+    `save_pretrained` output, the architecture override (tiny models), `stats.json` and, unless
+    disabled, LeRobot's own pre/post-processor files (whose normaliser holds the same stats)."""
+    ckpt = Path(directory)
+    policy.save_pretrained(ckpt)
+    if arch is not None:
+        (ckpt / ARCH_FILE).write_text(json.dumps(asdict(arch), indent=2))
+    (ckpt / STATS_FILE).write_text(json.dumps(stats, indent=2))
+    if lerobot_processors:
+        import torch
+        from lerobot.policies.pi0_fast.processor_pi0_fast import make_pi0_fast_pre_post_processors
+
+        tensors = {f: {k: torch.tensor(v, dtype=torch.float32) for k, v in d.items()} for f, d in stats.items()}
+        pre, post = make_pi0_fast_pre_post_processors(policy.config, tensors)
+        pre.save_pretrained(ckpt)
+        post.save_pretrained(ckpt)
+    return ckpt
