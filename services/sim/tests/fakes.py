@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from tokensteer_proto.messages import ActionChunk, Observation
+from tokensteer_proto.messages import ActionChunk, NormStats, Observation, PolicySpec
 from tokensteer_proto.runtime import Service
 from tokensteer_proto.settings import ServiceSettings
 
@@ -24,14 +24,23 @@ class FakePolicy(Service):
 
     name = "policy"
 
-    def __init__(self, settings: ServiceSettings, make: Callable[[Observation], np.ndarray | None], steered: bool = False) -> None:
+    def __init__(self, settings: ServiceSettings, make: Callable[[Observation], np.ndarray | None], steered: bool = False,
+                 spec_action_dim: int | None = None) -> None:
         super().__init__(settings)
         self.make = make
         self.steered = steered
+        self.spec_action_dim = spec_action_dim
         self.observations: list[Observation] = []
 
     def setup(self) -> None:
         self.serve(self.keys.policy_infer, Observation, self.on_observation)
+        if self.spec_action_dim is not None:
+            self.serve(self.keys.policy_spec, None, self.on_spec)
+
+    def on_spec(self) -> PolicySpec:
+        d = self.spec_action_dim
+        return self.message(PolicySpec, spec_version="fake", horizon=10, action_dim=d, normalization="identity",
+                            stats=NormStats(), tokenizer_files={})
 
     def on_observation(self, obs: Observation) -> ActionChunk:
         self.observations.append(obs)

@@ -70,13 +70,14 @@ def wait_until_seen(sim: SimService, service: str, timeout: float = 10.0) -> Non
 @pytest.fixture
 def rig(request):
     """A sim service, a fake policy and a client, in a fresh namespace."""
-    make, sim_overrides = request.param if hasattr(request, "param") else (constant_chunk(0.3), {})
+    make, sim_overrides, *rest = request.param if hasattr(request, "param") else (constant_chunk(0.3), {})
+    spec_dim = rest[0] if rest else None
     ns = f"simtest{next(_ns)}x{int(time.time() * 1000) % 10**8}"
     sim = SimService(SimSettings(namespace=ns, width=32, height=32, real_time=False, chunk_timeout_s=0.4,
                                  zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), **sim_overrides))
     with sim:
         loc = sim.listen_locators()
-        policy = FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), make)
+        policy = FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), make, spec_action_dim=spec_dim)
         with policy:
             client = Client(sim.keys, loc)
             wait_until_seen(sim, "policy")
@@ -141,3 +142,34 @@ def test_stop_ends_the_episode(rig) -> None:
     time.sleep(0.5)
     ev = client.command(action="stop")
     assert ev.kind == "stopped" and sim.episode is None
+
+
+@pytest.mark.parametrize("rig", [(constant_chunk(0.3), {}, 7)], indirect=True)
+def test_policy_with_another_action_space_is_refused(rig) -> None:
+    sim, policy, client = rig
+    reply = client.command(action="start", task="block_bowl", seed=0)
+    assert isinstance(reply, str) and "SpecMismatchError" in reply and sim.episode is None
+
+
+def test_success_event_carries_the_task_facts() -> None:
+    """An expert-driven policy (it reads the sim's physics in-process) ends the episode with success."""
+    ns = f"simexp{int(time.time() * 1000) % 10**8}"
+    sim = SimService(SimSettings(namespace=ns, width=32, height=32, real_time=False, execute_steps=1,
+                                 zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"])))
+    with sim:
+        loc = sim.listen_locators()
+        state = {}
+
+        def expert_chunk(obs):
+            if obs.step == 0:
+                state["expert"] = sim.env.expert(direction="left")
+            return np.tile(state["expert"].act(sim.env.physics), (10, 1))
+
+        with FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), expert_chunk):
+            client = Client(sim.keys, loc)
+            wait_until_seen(sim, "policy")
+            client.command(action="start", task="block_bowl", seed=2, max_steps=300)
+            ev = client.wait_for("success", timeout=40)
+            client.close()
+    assert ev.detail["picked_direction"] == "left" and ev.detail["success"] and ev.detail["progress"] == 1.0
+    assert 0.0 < ev.detail["path_efficiency"] < 1.0 and ev.detail["path_length"] > 0.2

@@ -78,7 +78,8 @@ class SimEnv:
         return float(self.task.progress(self.physics))
 
     def info(self) -> dict[str, Any]:
-        return self.task.info()
+        """The task's episode facts and the end-effector path metrics."""
+        return self.task.summary()
 
     def expert(self, **options: Any) -> Expert:
         return self.task.expert(self.physics, self.rng, **options)

@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 from tokensteer_proto import codec
-from tokensteer_proto.errors import DecodeError, TokensteerError
-from tokensteer_proto.messages import ActionChunk, EpisodeCommand, EpisodeEvent, Observation, RobotState
-from tokensteer_proto.runtime import Service
+from tokensteer_proto import robot
+from tokensteer_proto.errors import DecodeError, SpecMismatchError, TokensteerError
+from tokensteer_proto.messages import ActionChunk, EpisodeCommand, EpisodeEvent, Observation, PolicySpec, RobotState
+from tokensteer_proto.runtime import QueryError, Service
 
 from .control import check_chunk
 from .env import SimEnv
@@ -123,9 +124,25 @@ class SimService(Service):
             self.env = SimEnv(task, self.settings.width, self.settings.height, render=True, shadows=self.settings.shadows)
         return self.env
 
+    def _check_policy_spec(self) -> None:
+        """Refuse a policy that declares another action space (no spec served: nothing to check)."""
+        timeout = self.settings.policy_spec_timeout_s
+        if timeout <= 0:
+            return
+        try:
+            spec = self.query(self.keys.policy_spec, None, PolicySpec, timeout_s=timeout)
+        except (QueryError, DecodeError) as exc:
+            self.log.info("no policy spec to check", extra={"reason": str(exc)[:200]})
+            return
+        if spec.action_dim != robot.ACTION_DIM or spec.action_space != "joint_velocity" or abs(spec.control_hz - robot.CONTROL_HZ) > 1e-6:
+            raise SpecMismatchError(
+                f"policy {spec.spec_version} speaks {spec.action_dim}-D {spec.action_space} at {spec.control_hz} Hz; "
+                f"the sim executes {robot.ACTION_DIM}-D joint_velocity at {robot.CONTROL_HZ} Hz")
+
     def _start(self, cmd: EpisodeCommand) -> EpisodeEvent:
         if self.episode is not None:
             self._end("stopped", {"reason": "a new episode was started"})
+        self._check_policy_spec()
         env = self._env_for(cmd.task)
         env.reset(cmd.seed, cmd.instruction)  # TaskError (bad instruction) -> error reply, nothing starts
         self._episodes += 1

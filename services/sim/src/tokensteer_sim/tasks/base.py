@@ -72,6 +72,19 @@ class Task(ABC):
         """Episode facts for experiments (e.g. which block was picked); flat, JSON-able values."""
         return {}
 
+    def path_metrics(self) -> dict[str, float]:
+        """End-effector path length and the paper's path efficiency: |end - start| / travelled."""
+        if len(self.ee_path) < 2:
+            return {"path_length": 0.0, "path_efficiency": 0.0}
+        path = np.asarray(self.ee_path)
+        travelled = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+        straight = float(np.linalg.norm(path[-1] - path[0]))
+        return {"path_length": travelled, "path_efficiency": straight / travelled if travelled > 1e-9 else 0.0}
+
+    def summary(self) -> dict[str, Any]:
+        """`info()` plus the path metrics."""
+        return {**self.info(), **self.path_metrics()}
+
     @abstractmethod
     def expert(self, physics: Physics, rng: np.random.Generator, **options: Any) -> "Expert":
         """A scripted expert that solves this episode from the current state."""
