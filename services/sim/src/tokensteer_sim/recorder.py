@@ -86,22 +86,7 @@ class EpisodeRecorder:
         self.frames = 0
 
     def add(self, rec: StepRecord, instruction: str) -> None:
-        self.dataset.add_frame({
-            "observation.images.exterior": rec.exterior,
-            "observation.images.wrist": rec.wrist,
-            "observation.state": np.r_[rec.q, rec.gripper].astype(np.float32),
-            "observation.joint_velocity": rec.qd.astype(np.float32),
-            "observation.ee_pose": rec.ee_pose.astype(np.float32),
-            "action": rec.action.astype(np.float32),
-            "hold": np.array([int(rec.hold)]),
-            "chunk_step": np.array([rec.chunk_step]),
-            "steering.steered": np.array([int(rec.steered)]),
-            "steering.window_start": np.array([rec.window_start]),
-            "steering.window_width": np.array([rec.window_width]),
-            "steering.direction": np.array([DIRECTIONS.index(rec.direction or "none")]),
-            "progress": np.array([rec.progress], dtype=np.float32),
-            "task": instruction,
-        })
+        self.dataset.add_frame(frame_dict(rec, instruction))
         self.frames += 1
 
     def finish(self) -> Path | None:
@@ -120,6 +105,26 @@ class EpisodeRecorder:
         except Exception:
             pass
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def frame_dict(rec: StepRecord, instruction: str) -> dict[str, Any]:
+    """One LeRobot frame (see `features`) from a step record."""
+    return {
+        "observation.images.exterior": rec.exterior,
+        "observation.images.wrist": rec.wrist,
+        "observation.state": np.r_[rec.q, rec.gripper].astype(np.float32),
+        "observation.joint_velocity": rec.qd.astype(np.float32),
+        "observation.ee_pose": rec.ee_pose.astype(np.float32),
+        "action": rec.action.astype(np.float32),
+        "hold": np.array([int(rec.hold)]),
+        "chunk_step": np.array([rec.chunk_step]),
+        "steering.steered": np.array([int(rec.steered)]),
+        "steering.window_start": np.array([rec.window_start]),
+        "steering.window_width": np.array([rec.window_width]),
+        "steering.direction": np.array([DIRECTIONS.index(rec.direction or "none")]),
+        "progress": np.array([rec.progress], dtype=np.float32),
+        "task": instruction,
+    }
 
 
 def clean_incomplete(root: Path) -> int:
