@@ -159,7 +159,8 @@ def tiny_config(arch: TinyArch | None, text_dir: Path, fast_dir: Path, horizon: 
     from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
 
     side = arch.image_size if arch is not None else 224
-    names = ["exterior_image_1_left", "zero_image", "wrist_image_left"][:n_cameras] if n_cameras <= 3 else [f"cam{i}" for i in range(n_cameras)]
+    names = {1: ["exterior_image_1_left"], 2: ["exterior_image_1_left", "wrist_image_left"],
+             3: ["exterior_image_1_left", "zero_image", "wrist_image_left"]}.get(n_cameras, [f"cam{i}" for i in range(n_cameras)])
     inputs = {f"observation.images.{n}": PolicyFeature(FeatureType.VISUAL, (3, side, side)) for n in names}
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (action_dim,))
     return PI0FastConfig(
