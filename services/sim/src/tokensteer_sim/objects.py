@@ -123,7 +123,7 @@ def cabinet_with_drawer(spec: mujoco.MjSpec, name: str = "cabinet") -> tuple[str
     drawer.name = f"{name}_drawer"
     d, w, h = DRAWER_INNER
     wall = 0.006
-    drawer.pos = [0.004, 0, t + 0.002]
+    drawer.pos = [-0.001, 0, t + 0.002]
     jnt = drawer.add_joint()
     jnt.name = f"{name}_slide"
     jnt.type = mujoco.mjtJoint.mjJNT_SLIDE
@@ -133,6 +133,17 @@ def cabinet_with_drawer(spec: mujoco.MjSpec, name: str = "cabinet") -> tuple[str
     jnt.damping = [4.0, 0.0, 0.0]
     jnt.frictionloss = 0.5
     jnt.armature = 0.05
+    # A little yaw play: pushed off-centre the drawer twists, its sides bind on the cabinet and it jams.
+    play = drawer.add_joint()
+    play.name = f"{name}_play"
+    play.type = mujoco.mjtJoint.mjJNT_HINGE
+    play.axis = [0, 0, 1]
+    play.pos = [d / 2, 0, 0]
+    play.range = [-0.08, 0.08]
+    play.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+    play.stiffness = [0.3, 0.0, 0.0]
+    play.damping = [0.5, 0.0, 0.0]
+    play.armature = 0.01
     col = COLOURS["drawer"]
     bottom = _geom(drawer, mujoco.mjtGeom.mjGEOM_BOX, (d / 2, w / 2, wall / 2), pos=(d / 2, 0, wall / 2), rgba=col, name=f"{name}_bottom")
     bottom.mass = 0.3

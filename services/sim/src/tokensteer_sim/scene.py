@@ -302,6 +302,9 @@ def build_spec(shadows: bool = False, mesh_root: Path | None = None) -> mujoco.M
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0
+    # Parent-child contacts on: a drawer (child of its cabinet) must touch the cabinet to bind and jam.
+    # Robot geoms never collide with each other whatever this flag says (contype/conaffinity).
+    spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
     _add_world(spec, shadows)
     flange = _add_arm(spec, robot.panda_description(), mesh_root)
     _add_gripper(spec, flange)
