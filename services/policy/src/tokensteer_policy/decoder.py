@@ -51,12 +51,6 @@ class DecodeResult:
     fast_ids: np.ndarray
     """FAST id per span position; END_FAST_ID for the end marker, TEXT_FAST_ID for other text."""
     forced: np.ndarray
-    entropy_action: np.ndarray
-    entropy_full: np.ndarray
-    masked_mass: np.ndarray
-    top_ids: np.ndarray
-    """[n, k] the model's k most likely ids (its own vocabulary) at each position."""
-    top_probs: np.ndarray
     window_start: int
     window_width: int
     """The window actually forced (shorter than asked when the steering tokens ran out)."""
@@ -69,6 +63,60 @@ class DecodeResult:
     forward_passes: int = 0
     logits: list[torch.Tensor] | None = None
     """With `keep_logits`: the logits that predicted each position, prefix first."""
+    span_rows: torch.Tensor | None = field(default=None, repr=False)
+    """[n, V] the logits that predicted each span position (statistics are computed from them lazily)."""
+    allowed: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
+    """Span position -> the ids the constraint allowed there."""
+    action_idx: torch.Tensor | None = field(default=None, repr=False)
+    top_k: int = 5
+    _stats: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
+
+    def _computed(self) -> tuple[np.ndarray, ...]:
+        """(entropy_action, entropy_full, masked_mass, top_ids, top_probs), computed once, after the
+        decode, so that statistics never delay the chunk."""
+        if self._stats is None:
+            n = len(self.text_ids)
+            if n == 0 or self.span_rows is None:
+                z = np.zeros(0)
+                self._stats = (z, z, z, np.zeros((0, self.top_k), np.int64), np.zeros((0, self.top_k)))
+            else:
+                ent_a, ent_f, tops, topp, probs = _stats(self.span_rows, self.action_idx, self.top_k)
+                masked = np.zeros(n)
+                held = sorted(self.allowed)
+                if held:  # probability kept by the constraint, gathered in one pass
+                    r_idx = np.concatenate([np.full(self.allowed[i].size, i) for i in held])
+                    c_idx = np.concatenate([self.allowed[i] for i in held])
+                    dev = probs.device
+                    r_t = torch.from_numpy(r_idx).to(dev)
+                    kept = torch.zeros(n, dtype=probs.dtype, device=dev).index_add_(0, r_t, probs[r_t, torch.from_numpy(c_idx).to(dev)])
+                    kept = kept.double().cpu().numpy()
+                    masked[held] = np.clip(1.0 - kept[held], 0.0, 1.0)
+                self._stats = (ent_a, ent_f, masked, tops, topp)
+        return self._stats
+
+    @property
+    def entropy_action(self) -> np.ndarray:
+        """Entropy (nats) of the model's distribution renormalised over the action-token range."""
+        return self._computed()[0]
+
+    @property
+    def entropy_full(self) -> np.ndarray:
+        """Entropy (nats) of the model's distribution over the whole vocabulary."""
+        return self._computed()[1]
+
+    @property
+    def masked_mass(self) -> np.ndarray:
+        """Probability mass the constraint removed at each position (0 where forced or unconstrained)."""
+        return self._computed()[2]
+
+    @property
+    def top_ids(self) -> np.ndarray:
+        """[n, k] the model's k most likely ids (its own vocabulary) at each position."""
+        return self._computed()[3]
+
+    @property
+    def top_probs(self) -> np.ndarray:
+        return self._computed()[4]
 
     @property
     def action_fast_ids(self) -> list[int]:
@@ -275,21 +323,6 @@ def decode(
     span = seq[n_pre:]
     prefix_ok = prefix == list(vocab.prefix_ids) and (stop != "end" or n_pre == n_prefix)
     n = len(span)
-    if n:
-        ent_a, ent_f, tops, topp, probs = _stats(torch.stack([rows[n_pre + i] for i in range(n)]), action_idx, top_k)
-        masked = np.zeros(n)
-        held = [i for i in range(n) if n_pre + i in masks]
-        if held:  # probability kept by the constraint, gathered in one pass
-            r_idx = np.concatenate([np.full(masks[n_pre + i].size, i) for i in held])
-            c_idx = np.concatenate([masks[n_pre + i] for i in held])
-            dev = probs.device
-            kept = torch.zeros(n, dtype=probs.dtype, device=dev).index_add_(
-                0, torch.from_numpy(r_idx).to(dev), probs[torch.from_numpy(r_idx).to(dev), torch.from_numpy(c_idx).to(dev)])
-            kept = kept.double().cpu().numpy()
-            masked[held] = np.clip(1.0 - kept[held], 0.0, 1.0)
-    else:
-        ent_a = ent_f = masked = np.zeros(0)
-        tops, topp = np.zeros((0, top_k), np.int64), np.zeros((0, top_k))
     fast = np.array(
         [END_FAST_ID if t == vocab.end_id else (vocab.to_fast(t) if vocab.to_fast(t) >= 0 else TEXT_FAST_ID) for t in span],
         dtype=np.int64,
@@ -300,11 +333,6 @@ def decode(
         text_ids=span,
         fast_ids=fast,
         forced=np.array([k == "forced" for k in kinds[n_pre:]], dtype=bool),
-        entropy_action=ent_a,
-        entropy_full=ent_f,
-        masked_mass=np.asarray(masked, dtype=np.float64),
-        top_ids=tops,
-        top_probs=topp,
         window_start=b_eff,
         window_width=w_eff,
         stop=stop,
@@ -315,4 +343,8 @@ def decode(
         step_ms=step_ms,
         forward_passes=passes,
         logits=[rows[s] for s in range(len(seq))] if keep_logits else None,
+        span_rows=torch.stack([rows[n_pre + i] for i in range(n)]) if n else None,
+        allowed={p - n_pre: m for p, m in masks.items() if p >= n_pre},
+        action_idx=action_idx,
+        top_k=top_k,
     )

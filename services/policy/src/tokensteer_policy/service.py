@@ -6,7 +6,8 @@
   injected only if unexpired (now <= expires), built for the current spec_version, for this
   episode (or for no particular episode), of the spec's horizon and with ids in the FAST range.
 - `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w.
-- `keys.policy_trace` (pub): a DecodeTrace of every decode.
+- `keys.policy_trace` (pub): a DecodeTrace of every decode, published on the next tick (<= 0.1 s)
+  so that computing its statistics never delays the chunk.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class PolicyService(Service):
         self.b = settings.window_start
         self.w = settings.window_width
         self._steering: SteeringTokens | None = None
+        self._traces: list[tuple[Observation, object, object, str]] = []
         self._spec = self._make_spec()
 
     # ------------------------------------------------------------------ setup
@@ -47,6 +49,16 @@ class PolicyService(Service):
 
     def tick(self, now: float) -> None:
         self._pump()
+        self._flush_traces()
+
+    def teardown(self) -> None:
+        self._flush_traces()
+
+    def _flush_traces(self) -> None:
+        """Publish the traces of past decodes (their statistics are computed here, after the reply)."""
+        traces, self._traces = self._traces, []
+        for obs, r, c, version in traces:
+            self.publish(self.keys.policy_trace, self._trace(obs, r, c, version))
 
     def _pump(self) -> None:
         for msg in self._control_in.drain():
@@ -118,7 +130,7 @@ class PolicyService(Service):
         r, c = inf.result, inf.chunk
         self.count("chunks_valid" if c.valid else "chunks_invalid")
         steered = r.window_width > 0
-        self.publish(self.keys.policy_trace, self._trace(obs, r, c))
+        self._traces.append((obs, r, c, self.engine.spec_version))
         return self.message(
             ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=c.valid, reason=c.reason,
             actions=c.actions if c.valid else None, steered=steered, window_start=r.window_start,
@@ -126,13 +138,13 @@ class PolicyService(Service):
             spec_version=self.engine.spec_version, decode_ms=r.total_ms,
         )
 
-    def _trace(self, obs: Observation, r, c) -> DecodeTrace:
+    def _trace(self, obs: Observation, r, c, version: str) -> DecodeTrace:
         n = min(len(r.fast_ids), MAX_TOKENS)
         return self.message(
             DecodeTrace, episode_id=obs.episode_id, step=obs.step, ids=r.fast_ids[:n], forced=r.forced[:n],
             entropy_action=np.nan_to_num(r.entropy_action[:n]), entropy_full=np.nan_to_num(r.entropy_full[:n]),
-            masked_mass=r.masked_mass[:n] if self.engine.constrained else None, window_start=r.window_start,
-            window_width=r.window_width, valid=c.valid, reason=c.reason, spec_version=self.engine.spec_version,
+            masked_mass=r.masked_mass[:n] if r.allowed else None, window_start=r.window_start,
+            window_width=r.window_width, valid=c.valid, reason=c.reason, spec_version=version,
             prefill_ms=r.prefill_ms, per_token_ms=r.per_token_ms, total_ms=r.total_ms,
         )
 
