@@ -46,13 +46,16 @@ class Waypoint:
     """Control steps to stay after arriving (e.g. for the gripper to close)."""
     max_steps: int = 120
     speed: float = 0.35
+    require: Callable[[Physics], bool] | None = None
+    """Checked when the waypoint ends; if false, go back `retry_back` waypoints (e.g. a missed grasp)."""
+    retry_back: int = 0
 
 
 @dataclass
 class CartesianController:
     """Pose error -> joint velocities through the tool Jacobian."""
 
-    kp: float = 4.0
+    kp: float = 6.0
     kr: float = 3.0
     max_speed: float = 0.35
     max_rot_speed: float = 1.5
@@ -90,6 +93,8 @@ class WaypointExpert(Expert):
     waypoints: list[Waypoint]
     controller: CartesianController = field(default_factory=CartesianController)
     index: int = 0
+    max_retries: int = 3
+    retries: int = 0
     _steps: int = 0
     _arrived: int = -1
     _goal: tuple[np.ndarray, np.ndarray] | None = None
@@ -113,7 +118,11 @@ class WaypointExpert(Expert):
         if close and self._arrived < 0:
             self._arrived = self._steps
         if (self._arrived >= 0 and self._steps - self._arrived >= wp.wait) or self._steps >= wp.max_steps:
-            self.index += 1
+            if wp.require is not None and not wp.require(physics) and self.retries < self.max_retries:
+                self.retries += 1
+                self.index -= wp.retry_back
+            else:
+                self.index += 1
             self._steps, self._arrived, self._goal = 0, -1, None
         return np.concatenate([qd, [wp.gripper]])
 
@@ -127,8 +136,12 @@ def pick_and_place(
     place_yaw: Callable[[Physics], float] | None = None,
     carry_z: float = 0.2,
     lift_after: bool = True,
+    held: Callable[[Physics], bool] | None = None,
 ) -> list[Waypoint]:
-    """Waypoints of one pick-and-place: above, down, close, lift, carry, down, open, up."""
+    """Waypoints of one pick-and-place: above, down, close, lift, carry, down, open, up.
+
+    With `held`, a lift that ends without the object in the fingers goes back and tries again.
+    """
 
     def above(fn, z):
         return lambda p: np.array([*fn(p)[:2], z])
@@ -145,8 +158,10 @@ def pick_and_place(
     wps = [
         Waypoint(remember, yaw=lambda p: obj_yaw(p), gripper=0.0, tol=0.015, max_steps=120),
         Waypoint(lambda p: np.array([*obj_pos(p)[:2], grasp_z + 0.06]), yaw=yaw_at_pick, gripper=0.0, tol=0.01, max_steps=60),
-        Waypoint(lambda p: np.array([*obj_pos(p)[:2], grasp_z]), yaw=yaw_at_pick, gripper=0.0, tol=0.006, max_steps=60, speed=0.2),
-        Waypoint(lambda p: np.array([*p.tool_pos[:2], grasp_z]), yaw=yaw_at_pick, gripper=1.0, tol=0.01, wait=6, max_steps=20),
+        Waypoint(lambda p: np.array([*obj_pos(p)[:2], grasp_z]), yaw=yaw_at_pick, gripper=0.0, tol=0.008, wait=1, max_steps=60, speed=0.2),
+        Waypoint(lambda p: np.array([*p.tool_pos[:2], grasp_z]), yaw=yaw_at_pick, gripper=1.0, tol=0.015, wait=6, max_steps=20),
+        Waypoint(lambda p: np.array([*p.tool_pos[:2], grasp_z + 0.06]), yaw=yaw_at_pick, gripper=1.0, tol=0.02, max_steps=40,
+                 require=held, retry_back=4),
         Waypoint(lambda p: np.array([*p.tool_pos[:2], carry_z]), yaw=yaw_at_pick, gripper=1.0, tol=0.02, max_steps=60),
         Waypoint(above(place_pos, carry_z), yaw=drop_yaw, gripper=1.0, tol=0.015, max_steps=120),
         Waypoint(above(place_pos, place_z), yaw=drop_yaw, gripper=1.0, tol=0.008, max_steps=60, speed=0.2),

@@ -101,6 +101,7 @@ class _BlockTask(Task):
             place_pos=lambda p: p.data.body("bowl").xpos.copy(),
             grasp_z=half[2] + 0.002,
             place_z=BOWL_HEIGHT + 0.05,
+            held=lambda p: p.grasped(self.geoms[block]),
         ))
 
     def info(self) -> dict[str, Any]:
@@ -216,5 +217,5 @@ class ScatteredBlocks(_BlockTask):
             tool = physics.tool_pos[:2]
             block = min(self.blocks, key=lambda b: np.linalg.norm(body_pos(physics, b)[:2] - tool))
         expert = self.block_expert(physics, block)
-        expert.waypoints = expert.waypoints[:5]  # above, down, close, lift
+        expert.waypoints = expert.waypoints[:6]  # above, down, close, lift a little (retry if missed), lift
         return expert

@@ -84,6 +84,7 @@ class Drawer(Task):
             grasp_z=0.018,
             place_z=0.15,
             place_yaw=lambda p: np.pi / 2,
+            held=lambda p: p.grasped(self.banana_geoms),
         )
         cab_y = lambda p: p.data.body(self.cabinet).xpos[1]
         push_z = 0.045

@@ -115,5 +115,6 @@ class SpongeSwap(Task):
                 grasp_z=0.012 + SPONGE[2],
                 place_z=0.012 + 2 * SPONGE[2] + 0.02,
                 carry_z=0.16,
+                held=lambda p, s=s: p.grasped(self.geoms[s]),
             )
         return WaypointExpert(wps)
