@@ -173,3 +173,12 @@ def test_success_event_carries_the_task_facts() -> None:
             client.close()
     assert ev.detail["picked_direction"] == "left" and ev.detail["success"] and ev.detail["progress"] == 1.0
     assert 0.0 < ev.detail["path_efficiency"] < 1.0 and ev.detail["path_length"] > 0.2
+
+
+def test_reset_puts_the_scene_back_without_running(rig) -> None:
+    sim, policy, client = rig
+    ev = client.command(action="reset", task="language_blocks", seed=3)
+    assert ev.kind == "stopped" and ev.detail["reset"] and ev.instruction in sim.env.task.instructions
+    time.sleep(0.3)
+    assert sim.episode is None and not policy.observations
+    assert client.command(action="reset").task == "language_blocks"  # same task when none is named
