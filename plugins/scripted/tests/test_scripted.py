@@ -123,3 +123,40 @@ def test_oracle_waits_without_robot_state_and_closes_fast():
     plugin.close()
     thread.join(1.0)
     assert not thread.is_alive() and got == []
+
+
+def test_script_on_episode_plays_once_per_started_episode():
+    class Events:
+        def __init__(self) -> None:
+            self.event: EpisodeEvent | None = None
+
+        def start(self, episode_id: str) -> None:
+            self.event = EpisodeEvent(stamp=time.time(), seq=1, sender="sim", episode_id=episode_id, kind="started")
+
+        def get(self):
+            return self.event
+
+        def age(self):
+            return 0.0
+
+    events = Events()
+    plugin = ScriptedPlugin({"script": "0.1 left", "on_episode": True, "rate_hz": 50})
+    plugin.start(_ctx(lambda key, model: events))
+    got: list = []
+    thread = threading.Thread(target=lambda: got.extend((s.kind, time.time()) for s in plugin.samples()), daemon=True)
+    thread.start()
+    time.sleep(0.2)
+    assert got == []  # nothing before an episode starts
+    t_start = time.time()
+    events.start("ep-1")
+    time.sleep(0.3)
+    first = [k for k, _ in got]
+    assert first[0] == "discrete" and first[-1] == "release" and got[0][1] - t_start < 0.1
+    events.start("ep-1")  # the same episode again: not replayed
+    time.sleep(0.2)
+    assert len(got) == len(first)
+    events.start("ep-2")
+    time.sleep(0.3)
+    plugin.close()
+    thread.join(1.0)
+    assert [k for k, _ in got[len(first):]][-1] == "release" and len(got) > len(first)

@@ -50,6 +50,9 @@ class ScriptedPlugin:
     Options (script mode):
         script      path to a script file, or the steps inline ("1 rest, 2 left, 0.5 up")
         loop        repeat the script (default false)
+        on_episode  start the script when the sim starts an episode (its `started` event) and play
+                    it once per episode, instead of at once (default false) — the paper's
+                    protocol: steer toward the target for the first second of the episode
     Options (mode=oracle): reads `RobotState.ee_position` from the sim over Zenoh and presses
     keys toward the current goal:
         targets     "x,y,z[; x,y,z ...]" subgoals in order (m, base frame); without it the goal is
@@ -69,6 +72,7 @@ class ScriptedPlugin:
             raise ValueError(f"mode {self.mode!r}: use script or oracle")
         self.rate_hz = float(options.get("rate_hz", 20.0))
         self.loop = _flag(options.get("loop", False))
+        self.on_episode = _flag(options.get("on_episode", False))
         self._closed = threading.Event()
         self.steps = read(str(options["script"])) if self.mode == "script" and "script" in options else None
         self.goals = _points(options["targets"]) if "targets" in options else []
@@ -84,6 +88,7 @@ class ScriptedPlugin:
         if self.mode == "script":
             if self.steps is None:
                 raise PluginError(context.name, "script mode needs the option `script` (a file or inline steps)")
+            self.events = context.subscribe(context.keys.sim_events, EpisodeEvent) if self.on_episode else None
             return
         self.robot = context.subscribe(context.keys.robot_state, RobotState)
         self.events = context.subscribe(context.keys.sim_events, EpisodeEvent) if not self.goals else None
@@ -104,8 +109,22 @@ class ScriptedPlugin:
             yield IntentInput.discrete(direction, confidence, now)
             self._sleep(min(period, end - time.time()))
 
-    def _script(self) -> Iterator[IntentInput]:
+    def _next_episode(self, played: str | None) -> str | None:
+        """Wait for a `started` event of an episode not played yet; its id (None once closed)."""
         while not self._closed.is_set():
+            event = self.events.get()
+            if event is not None and event.kind == "started" and event.episode_id != played:
+                return event.episode_id
+            self._sleep(0.01)
+        return None
+
+    def _script(self) -> Iterator[IntentInput]:
+        played: str | None = None
+        while not self._closed.is_set():
+            if self.on_episode:
+                played = self._next_episode(played)
+                if played is None:
+                    return
             t0, last = time.time(), None
             while not self._closed.is_set():
                 cur = at(self.steps, time.time() - t0)
@@ -120,10 +139,10 @@ class ScriptedPlugin:
                 else:
                     yield IntentInput.discrete(step.direction, step.confidence)
                     self._sleep(1.0 / self.rate_hz)
-            if not self.loop:
+            if not self._closed.is_set() and not self.loop:
+                yield IntentInput.release()
+            if not (self.loop or self.on_episode):
                 break
-        if not self._closed.is_set():
-            yield IntentInput.release()
 
     def _goal(self) -> np.ndarray | None:
         if self.goals:
