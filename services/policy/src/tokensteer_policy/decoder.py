@@ -159,7 +159,7 @@ def _choose(logits: torch.Tensor, sampling: Sampling, gen: torch.Generator | Non
     """Pick the next id from the whole vocabulary."""
     if sampling.mode == "greedy":
         return int(torch.argmax(logits))
-    probs = torch.softmax(logits.double() / sampling.temperature, dim=-1)
+    probs = torch.softmax(logits.detach().double().cpu() / sampling.temperature, dim=-1)  # the generator is on the CPU
     if sampling.top_p < 1.0:
         probs = torch.from_numpy(_top_p(probs.numpy(), sampling.top_p))
     return int(torch.multinomial(probs, 1, generator=gen))
