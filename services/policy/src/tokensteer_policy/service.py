@@ -2,9 +2,10 @@
 
 - `keys.policy_spec` (queryable, bodiless): the PolicySpec; also published at start and whenever
   the engine changes (`swap_engine`).
-- `keys.policy_infer` (queryable): Observation -> ActionChunk. The freshest SteeringTokens are
-  injected only if unexpired (now <= expires), built for the current spec_version, for this
-  episode (or for no particular episode), of the spec's horizon and with ids in the FAST range.
+- `keys.policy_infer` (queryable): Observation -> ActionChunk. The newest SteeringTokens (a newer
+  message supersedes older ones) are injected only if unexpired (now <= expires), built for the
+  current spec_version, for this episode (or for no particular episode), of the spec's shape and
+  with ids in the FAST range; otherwise the decode is unsteered.
 - `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w.
 - `keys.policy_trace` (pub): a DecodeTrace of every decode, published on the next tick (<= 0.1 s)
   so that computing its statistics never delays the chunk.
@@ -108,7 +109,7 @@ class PolicyService(Service):
             return None, "other_spec"
         if tok.episode_id is not None and tok.episode_id != obs.episode_id:
             return None, "other_episode"
-        if tok.horizon != self.engine.horizon or tok.ids.size == 0:
+        if tok.horizon != self.engine.horizon or tok.chunk.shape[1] != self.engine.action_dim or tok.ids.size == 0:
             return None, "bad_shape"
         if int(tok.ids.min()) < 0 or int(tok.ids.max()) >= self.engine.model.vocab.fast_size:
             return None, "bad_ids"
