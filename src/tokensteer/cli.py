@@ -139,7 +139,7 @@ def collect(
 
 @app.command()
 def train(
-    data: Annotated[Path, typer.Option(help="Dataset directory written by `tokensteer collect`.")] = Path("runs/demos"),
+    data: Annotated[str, typer.Option(help="Dataset directory written by `tokensteer collect` (several: comma-separated).")] = "runs/demos",
     out: Annotated[Path, typer.Option(help="Run directory; an existing one is resumed.")] = Path("runs/train"),
     seed: Annotated[int, typer.Option(help="Seed (weights, split, batches).")] = 0,
     steps: Annotated[int, typer.Option(help="Optimiser steps (the cosine schedule spans them).")] = 8000,
@@ -195,3 +195,22 @@ def eval_(
                      temperature=temperature, top_p=top_p, w=w, b=b, magnitude=magnitude, steer_s=steer_s,
                      workers=workers, out=out)
     typer.echo(json.dumps(evaluate(cfg, report=typer.echo)["results"], indent=2))
+
+
+@app.command()
+def demo(
+    direction: Annotated[str, typer.Option(help="Block to steer toward: left, right, forward or back.")] = "left",
+    seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
+    window_width: Annotated[int, typer.Option(help="Injection window w (tokens).")] = 2,
+    window_start: Annotated[int, typer.Option(help="Injection start b (action-token index).")] = 0,
+    max_steps: Annotated[int, typer.Option(help="Episode timeout in 15 Hz steps.")] = 300,
+    out: Annotated[Path, typer.Option(help="Where the summary, plot and video go.")] = Path("runs/demo"),
+    fast: Annotated[bool, typer.Option(help="Run the sim as fast as possible instead of at 15 Hz wall clock.")] = False,
+) -> None:
+    """Bring every service up, run one steered block_bowl episode, and report what happened."""
+    from .demo import DemoOptions, run_demo
+
+    options = DemoOptions(direction=direction, seed=seed, window_width=window_width, window_start=window_start,
+                          max_steps=max_steps, out_dir=out, real_time=not fast)
+    summary = run_demo(options, report=lambda line: typer.echo(f"[demo] {line}"))
+    typer.echo(json.dumps(summary, indent=2))
