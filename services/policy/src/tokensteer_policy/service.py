@@ -37,6 +37,8 @@ class PolicyService(Service):
         self.w = settings.window_width
         self._steering: SteeringTokens | None = None
         self._traces: list[tuple[Observation, object, object, str]] = []
+        self._next_engine: PolicyEngine | None = None
+        self._control_in = self._steering_in = None  # inboxes, declared in setup()
         self._spec = self._make_spec()
 
     # ------------------------------------------------------------------ setup
@@ -62,6 +64,9 @@ class PolicyService(Service):
             self.publish(self.keys.policy_trace, self._trace(obs, r, c, version))
 
     def _pump(self) -> None:
+        if self._control_in is None or self._steering_in is None:
+            return
+        self._apply_engine()
         for msg in self._control_in.drain():
             self.count("in")
             self.on_control(msg)
@@ -76,12 +81,20 @@ class PolicyService(Service):
                             prompt_format=PROMPT_FORMAT)
 
     def swap_engine(self, engine: PolicyEngine) -> None:
-        """Serve another model; the new spec is announced and old steering is dropped."""
+        """Serve another model (safe from any thread): applied on the service thread before the next
+        inference, then the new spec is announced and steering built for the old one is dropped."""
+        self._next_engine = engine
+        self._wake.set()
+
+    def _apply_engine(self) -> None:
+        engine, self._next_engine = self._next_engine, None
+        if engine is None:
+            return
         self.engine = engine
         self._steering = None
         self._spec = self._make_spec()
-        if self.session is not None:
-            self.publish(self.keys.policy_spec, self._spec)
+        self.publish(self.keys.policy_spec, self._spec)
+        self.log.info("spec changed", extra={"spec_version": engine.spec_version})
 
     # --------------------------------------------------------------- handlers
     def on_spec(self) -> PolicySpec:

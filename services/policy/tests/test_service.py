@@ -1,0 +1,89 @@
+"""Service logic: which steering is injected, run-time control, spec announcements (in-process Zenoh)."""
+
+from __future__ import annotations
+
+import queue
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from tokensteer_policy.engine import PolicyEngine
+from tokensteer_policy.service import PolicyService
+from tokensteer_policy.settings import PolicySettings
+from tokensteer_policy.testing import constant_chunk, make_obs
+from tokensteer_proto import codec, fast
+from tokensteer_proto.messages import PolicySpec, SteeringControl, SteeringTokens
+from tokensteer_proto.settings import ZenohSettings
+from tokensteer_proto.testing import unique_namespace
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_ckpt):
+    return PolicyEngine.from_settings(PolicySettings(backend="checkpoint", checkpoint=tiny_ckpt.root, device="cpu",
+                                                     spec_version="spec-a"))
+
+
+def settings(**kw) -> PolicySettings:
+    return PolicySettings(namespace=unique_namespace(), instance="pol-test", backend="tiny", window_width=2,
+                          zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), **kw)
+
+
+def tokens(fast_tok, *, ttl=5.0, spec="spec-a", episode="ep", seq=1, stamp=None, ids=None):
+    now = time.time() if stamp is None else stamp
+    return SteeringTokens(stamp=now, seq=seq, sender="kin.test", ids=fast_tok.encode(constant_chunk(1)) if ids is None else ids,
+                          chunk=np.zeros((10, 8)), direction="left", vector=np.array([0.0, 1.0, 0.0]), magnitude=0.5,
+                          q=np.zeros(7), horizon=10, spec_version=spec, episode_id=episode, expires=now + ttl)
+
+
+def test_only_fresh_same_spec_same_episode_steering_is_used(engine, fast_tok):
+    svc = PolicyService(settings(), engine)
+    obs = make_obs(0, episode_id="ep")
+    assert svc.usable_steering(obs) == (None, "none")
+    cases = [
+        (tokens(fast_tok), "ok"),
+        (tokens(fast_tok, episode=None), "ok"),
+        (tokens(fast_tok, ttl=0.0, stamp=time.time() - 1), "expired"),
+        (tokens(fast_tok, spec="spec-b"), "other_spec"),
+        (tokens(fast_tok, episode="ep-2"), "other_episode"),
+        (tokens(fast_tok, ids=np.array([0, 10_000])), "bad_ids"),
+    ]
+    for msg, why in cases:
+        svc._steering = None
+        svc.on_steering(msg)
+        assert svc.usable_steering(obs)[1] == why
+    # an older message never replaces a newer one
+    svc._steering = None
+    new, old = tokens(fast_tok, seq=2), tokens(fast_tok, seq=1, spec="spec-b", stamp=time.time() - 0.5)
+    svc.on_steering(new)
+    svc.on_steering(old)
+    assert svc.usable_steering(obs)[1] == "ok"
+    svc.on_control(SteeringControl.now("t", 1, enabled=False))
+    assert svc.usable_steering(obs) == (None, "disabled")
+    svc.on_control(SteeringControl.now("t", 2, enabled=True, window_start=1, window_width=3))
+    chunk = svc.on_infer(obs)
+    assert chunk.valid and chunk.steered and (chunk.window_start, chunk.window_width) == (1, 3)
+    assert len(svc._traces) == 1
+
+
+def test_spec_is_announced_at_start_and_on_change(engine, tiny_ckpt):
+    s = settings()
+    got: queue.Queue[PolicySpec] = queue.Queue()
+    with PolicyService(s, engine) as svc:
+        locators = svc.listen_locators()
+        conf = ZenohSettings(connect=locators).to_config()
+        with zenoh.open(conf) as client:
+            sub = client.declare_subscriber(svc.keys.policy_spec, lambda smp: got.put(codec.decode(smp.payload.to_bytes(), PolicySpec)))
+            reply = next(iter(client.get(svc.keys.policy_spec, timeout=5)))
+            assert codec.decode(reply.ok.payload.to_bytes(), PolicySpec).spec_version == "spec-a"
+            other = PolicyEngine(engine.model, engine.codec, normalization=engine.normalization, stats=engine.stats,
+                                 tokenizer_files=engine.tokenizer_files, spec_version="spec-b")
+            svc._steering = tokens(fast.FastTokenizer.load(tiny_ckpt.fast_tokenizer))
+            svc.swap_engine(other)
+            spec = got.get(timeout=5)
+            assert spec.spec_version == "spec-b" and spec.tokenizer_files == engine.tokenizer_files
+            reply = next(iter(client.get(svc.keys.policy_spec, timeout=5)))
+            assert codec.decode(reply.ok.payload.to_bytes(), PolicySpec).spec_version == "spec-b"
+            assert svc._steering is None
+            sub.undeclare()
