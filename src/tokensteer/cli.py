@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .definitions import load_definitions
+from .definitions import load_definitions, with_keyboard
 from .launcher import Launcher, LaunchError, RunState, state_dir
 from .status import collect_status, format_status
 
@@ -40,9 +40,12 @@ def up(
     port: Annotated[int, typer.Option(help="Router port on 127.0.0.1 (0: any free port).")] = 0,
     only: Annotated[Optional[str], typer.Option(help="Comma-separated services to start (default: all).")] = None,
     timeout: Annotated[float, typer.Option(help="Seconds to wait for every service to be alive.")] = 30.0,
+    keyboard: Annotated[bool, typer.Option(help="Steer from this terminal: the intent service runs the keyboard plugin here.")] = False,
 ) -> None:
     """Start every service as a local process and supervise them until Ctrl-C or `tokensteer down`."""
     definitions = load_definitions()
+    if keyboard:
+        definitions = with_keyboard(definitions)
     if only:
         wanted = [s.strip() for s in only.split(",") if s.strip()]
         unknown = sorted(set(wanted) - {d.name for d in definitions})
@@ -57,7 +60,8 @@ def up(
         signal.signal(sig, lambda *_: stop.set())
     report = lambda line: typer.echo(f"[tokensteer] {line}")  # noqa: E731
     launcher = Launcher(definitions, namespace=namespace or f"ts-{uuid.uuid4().hex[:8]}",
-                        router_listen=f"tcp/127.0.0.1:{port}", startup_timeout_s=timeout, report=report)
+                        router_listen=f"tcp/127.0.0.1:{port}", startup_timeout_s=timeout, report=report,
+                        interactive=frozenset({"intent"} if keyboard else ()))
     code = 0
     try:
         launcher.start().save(_state_file())

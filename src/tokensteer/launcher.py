@@ -92,8 +92,11 @@ class Launcher:
         router_listen: str = "tcp/127.0.0.1:0",
         startup_timeout_s: float = 30.0,
         report: Callable[[str], None] = print,
+        interactive: frozenset[str] = frozenset(),
     ) -> None:
         self.definitions = definitions
+        self.interactive = interactive
+        """Services that share the launcher's terminal (the keyboard plugin reads /dev/tty)."""
         self.keys = Keys(namespace)
         self.router_listen = router_listen
         self.startup_timeout_s = startup_timeout_s
@@ -160,9 +163,10 @@ class Launcher:
     def _start_service(self, definition: ServiceDefinition) -> None:
         command = [sys.executable if part == "python" else part for part in definition.command]
         log = open(self.log_dir / f"{definition.name}.log", "wb")
+        interactive = definition.name in self.interactive
         self._procs[definition.name] = subprocess.Popen(
             command, env=self._environment(definition), stdout=log, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent, start_new_session=True,
+            stdin=None if interactive else subprocess.DEVNULL, preexec_fn=_die_with_parent, start_new_session=not interactive,
         )
         self.report(f"{definition.name}: started pid {self._procs[definition.name].pid}: {' '.join(definition.command)}")
 

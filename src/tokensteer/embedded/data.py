@@ -63,7 +63,21 @@ def _png_column(table, key: str) -> np.ndarray:
 
 
 def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos") -> Demos:
-    """Read a dataset written by `collect` through LeRobot's own reader."""
+    """Read a dataset written by `collect` through LeRobot's own reader; `root` may list several
+    dataset directories separated by commas (their episodes are concatenated)."""
+    roots = [r.strip() for r in str(root).split(",") if r.strip()]
+    if len(roots) > 1:
+        parts = [load_demos(r, repo_id) for r in roots]
+        offsets = np.cumsum([0] + [int(p.episode.max()) + 1 for p in parts[:-1]])
+        eps = []
+        for p, off in zip(parts, offsets):
+            eps += [{**e, "episode_index": int(e["episode_index"]) + int(off)} for e in p.episodes]
+        return Demos(
+            exterior=np.concatenate([p.exterior for p in parts]), wrist=np.concatenate([p.wrist for p in parts]),
+            state=np.concatenate([p.state for p in parts]), action=np.concatenate([p.action for p in parts]),
+            episode=np.concatenate([p.episode + off for p, off in zip(parts, offsets)]),
+            instruction=sum((p.instruction for p in parts), []), episodes=eps,
+        )
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset(repo_id, root=root)

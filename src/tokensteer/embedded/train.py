@@ -32,8 +32,8 @@ IMAGE_FEATURES = ("observation.images.exterior_image_1_left", "observation.image
 class TrainConfig:
     """One training run."""
 
-    data: Path
-    """Dataset directory written by `tokensteer collect`."""
+    data: Path | str
+    """Dataset directory written by `tokensteer collect` (several: comma-separated)."""
     out: Path
     """Run directory (resumes when it holds `last.pt`)."""
     seed: int = 0
