@@ -179,3 +179,17 @@ def test_openpi_layout_equals_a_training_forward_without_the_second_bos(tiny_pol
     block = [*r.prefix_ids, *r.text_ids]
     ref = m.teacher_forced_logits(obs, block)  # row j predicts block[j+1]
     torch.testing.assert_close(torch.stack(r.logits[1:]), ref[: len(block) - 1], atol=TOL, rtol=0)
+
+
+def test_prompt_follows_openpi_and_the_state_normalisation(tiny_policy):
+    q01, q99 = np.zeros(8), np.ones(8)
+    state = np.array([-0.5, 0.0, 0.5, 1.0, 1.5, 0.26, 0.76, 0.5])
+    lerobot_like = Pi0FastModel(tiny_policy, state_q01=q01, state_q99=q99, state_clip=False)
+    p = lerobot_like.prompt("Pick_up the Block", state)
+    bins = np.digitize(state * 2 - 1, bins=np.linspace(-1, 1, 257)[:-1]) - 1
+    assert p == f"Task: pick up the block, State: {' '.join(map(str, bins))};\n"
+    assert p.split("State: ")[1].split()[0] == "-1"  # below q01, as LeRobot and openpi write it
+    clipped = Pi0FastModel(tiny_policy, state_q01=q01, state_q99=q99).prompt("x", state)
+    assert clipped.split("State: ")[1].split()[0] == "0"
+    ms = Pi0FastModel(tiny_policy, state_mean=np.full(8, 0.5), state_std=np.full(8, 0.5), state_clip=False)
+    assert ms.prompt("x", state) == p.replace("pick up the block", "x")

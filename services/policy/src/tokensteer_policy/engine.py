@@ -22,7 +22,7 @@ from .decoder import DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from .settings import PolicySettings
-from .tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR, build_tiny_checkpoint
+from .tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR, build_tiny_checkpoint, read_arch
 
 log = logging.getLogger(__name__)
 
@@ -122,8 +122,17 @@ class PolicyEngine:
         norm_stats = NormStats(**{k: act[k][:dim] for k in ("q01", "q99", "mean", "std") if k in act})
         normalizer = Normalizer(mode, norm_stats, dim)
         state = stats.get("observation.state", {})
-        model = Pi0FastModel(policy, layout=s.layout, cameras=s.cameras,
-                             state_q01=state.get("q01"), state_q99=state.get("q99"))
+        state_mode = _MODES.get(mapping.get("STATE", ""), "identity")
+        if state_mode != "identity" and not all(k in state for k in {"quantile": ("q01", "q99"), "mean_std": ("mean", "std")}[state_mode]):
+            raise CheckpointError(f"{state_mode} state normalisation needs observation.state stats")
+        clip = s.state_clip if s.state_clip is not None else read_arch(ckpt_dir) is not None
+        model = Pi0FastModel(
+            policy, layout=s.layout, cameras=s.cameras, state_clip=clip,
+            state_q01=state.get("q01") if state_mode == "quantile" else None,
+            state_q99=state.get("q99") if state_mode == "quantile" else None,
+            state_mean=state.get("mean") if state_mode == "mean_std" else None,
+            state_std=state.get("std") if state_mode == "mean_std" else None,
+        )
         codec = ActionCodec(policy.action_tokenizer, policy.config.chunk_size, dim, normalizer)
         files = fast_blob(Path(fast_dir))
         digest = hashlib.sha256(b"".join(files[k] for k in sorted(files)) + json.dumps(

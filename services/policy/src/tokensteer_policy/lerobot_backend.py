@@ -116,7 +116,9 @@ class Pi0FastModel:
     """`ActionTokenModel` over a loaded `PI0FastPolicy`."""
 
     def __init__(self, policy: Any, *, layout: Layout = "training", cameras: Sequence[CameraSlot] | None = None,
-                 state_q01: np.ndarray | None = None, state_q99: np.ndarray | None = None) -> None:
+                 state_q01: np.ndarray | None = None, state_q99: np.ndarray | None = None,
+                 state_mean: np.ndarray | None = None, state_std: np.ndarray | None = None,
+                 state_clip: bool = True) -> None:
         if layout not in ("training", "lerobot", "openpi"):
             raise ValueError(f"layout must be training, lerobot or openpi, got {layout!r}")
         self.policy = policy
@@ -131,8 +133,12 @@ class Pi0FastModel:
         if len(cameras) != len(self.image_keys):
             raise ValueError(f"{len(cameras)} camera slots for {len(self.image_keys)} image inputs {self.image_keys}")
         self.cameras = tuple(cameras)
-        self.state_q01 = None if state_q01 is None else np.asarray(state_q01, dtype=np.float64)
-        self.state_q99 = None if state_q99 is None else np.asarray(state_q99, dtype=np.float64)
+        arr = lambda v: None if v is None else np.asarray(v, dtype=np.float64)  # noqa: E731
+        self.state_q01, self.state_q99 = arr(state_q01), arr(state_q99)
+        self.state_mean, self.state_std = arr(state_mean), arr(state_std)
+        self.state_clip = state_clip
+        """Clip the normalised state to [-1, 1] before digitising (this project's trained models).
+        LeRobot and openpi do not clip: a value below -1 becomes bin -1, above 1 bin 255."""
         pg = self.core.paligemma_with_expert.paligemma
         self.lm_head = pg.lm_head
         self.bf16 = pg.model.language_model.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16
@@ -152,14 +158,22 @@ class Pi0FastModel:
 
     # ------------------------------------------------------------------ inputs
     def prompt(self, instruction: str, state: np.ndarray) -> str:
-        """openpi's π0-FAST prompt: lower-cased task and the state digitised into 256 bins."""
+        """openpi's π0-FAST prompt: lower-cased task and the normalised state digitised into 256 bins
+        (quantile stats when given, else mean/std, as the checkpoint normalises its state)."""
         s = np.asarray(state, dtype=np.float64)
         if self.state_q01 is not None and self.state_q99 is not None:
             lo, hi = self.state_q01[: s.size], self.state_q99[: s.size]
             if lo.size != s.size:
                 raise ValueError(f"state stats cover {lo.size} dims, the state has {s.size}")
             width = np.where(hi - lo == 0, 1e-8, hi - lo)
-            s = np.clip((s - lo) / width * 2 - 1, -1, 1)
+            s = (s - lo) / width * 2 - 1
+        elif self.state_mean is not None and self.state_std is not None:
+            mean, std = self.state_mean[: s.size], self.state_std[: s.size]
+            if mean.size != s.size:
+                raise ValueError(f"state stats cover {mean.size} dims, the state has {s.size}")
+            s = (s - mean) / (std + 1e-8)
+        if self.state_clip:
+            s = np.clip(s, -1, 1)
         bins = np.digitize(s, bins=np.linspace(-1, 1, 256 + 1)[:-1]) - 1
         text = instruction.lower().strip().replace("_", " ").replace("\n", " ")
         return f"Task: {text}, State: {' '.join(map(str, bins.tolist()))};\n"

@@ -46,6 +46,10 @@ class PolicySettings(ServiceSettings):
     window_width: int = Field(default=2, ge=0, le=MAX_TOKENS)
     spec_version: str | None = None
     """Spec version announced to other services (default: derived from the model and tokenizer)."""
+    state_clip: bool | None = None
+    """Clip the normalised state to [-1, 1] before digitising it into the prompt. Default: on for
+    checkpoints built by this project (they were trained so), off otherwise (LeRobot and openpi
+    do not clip)."""
     cameras: list[Literal["exterior", "zero", "wrist"]] | None = None
     """Camera of each image input, in the checkpoint's order (default: exterior, zero, wrist)."""
 
