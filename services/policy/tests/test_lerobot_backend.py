@@ -85,10 +85,16 @@ def test_one_pass_equals_step_by_step(tiny_policy, state_stats, fast_tok):
 def test_lerobot_layout_reproduces_lerobot_decode_exactly(tiny_policy, state_stats, seed):
     m = model(tiny_policy, state_stats, layout="lerobot")
     obs = make_obs(seed)
-    r = decode(m, obs, w=0, max_len=60, constraint=None, force_prefix=False)
+    r = decode(m, obs, w=0, max_len=60, constraint=None, force_prefix=False, keep_logits=True)
     ours = r.prefix_ids + r.text_ids
-    ref = m.lerobot_decode(obs, len(ours) + 2)
+    seen: list[torch.Tensor] = []
+    hook = m.lm_head.register_forward_hook(lambda _m, _i, out: seen.append(out.detach()[0, -1]))
+    try:
+        ref = m.lerobot_decode(obs, len(ours))
+    finally:
+        hook.remove()
     assert ours == ref[: len(ours)]
+    assert all(torch.equal(a, b) for a, b in zip(r.logits, seen, strict=True))  # bit for bit
 
 
 def test_bos_layout_differs_from_training(tiny_policy, state_stats):
