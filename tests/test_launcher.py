@@ -85,7 +85,8 @@ def test_up_status_reject_kill_down(tmp_path):
     """All four services come up as processes, reject garbage, are reported when killed, and go down cleanly."""
     up = Up(tmp_path)
     try:
-        line = up.wait_for(r"all 4 services alive in", timeout_s=60)
+        up.wait_for(r"\] up; ", timeout_s=60)  # printed once the state file is written
+        line = up.wait_for(r"all 4 services alive in", timeout_s=1)
         seconds = float(re.search(r"alive in ([\d.]+) s", line)[1])
         assert seconds < 30, line
         state = up.state()
@@ -97,11 +98,17 @@ def test_up_status_reject_kill_down(tmp_path):
             for row in rows:
                 for key in row["keys"]:
                     session.put(key, b"\xc1not msgpack")
+                for key in row["served"]:
+                    replies = list(session.get(key, payload=b"\xc1not msgpack", timeout=5.0))
+                    assert replies and all(r.err is not None for r in replies), key
             time.sleep(2.5)  # > 2 heartbeats
         after = {r["service"]: r for r in json.loads(up.cli("status", "--json"))}
         assert sorted(after) == ["intent", "kinematics", "policy", "sim"]
+        listening = {r["service"] for r in rows if r["keys"] or r["served"]}
+        assert {"kinematics", "policy", "sim"} <= listening  # intent only listens to its plugins
         for row in rows:
-            assert after[row["service"]]["counters"].get("rejected", 0) >= len(row["keys"]) > 0, after[row["service"]]
+            expected = len(row["keys"]) + len(row["served"])
+            assert after[row["service"]]["counters"].get("rejected", 0) >= expected, after[row["service"]]
 
         os.kill(state["pids"]["intent"], signal.SIGKILL)
         up.wait_for(r"intent: liveliness lost", timeout_s=15)
@@ -123,7 +130,7 @@ def test_two_deployments_at_once_do_not_hear_each_other(tmp_path):
     a, b = Up(tmp_path / "a", "--namespace", "run-a", compose=compose), Up(tmp_path / "b", "--namespace", "run-b", compose=compose)
     try:
         for up in (a, b):
-            up.wait_for(r"all 1 services alive", timeout_s=30)
+            up.wait_for(r"\] up; ", timeout_s=30)
         state_a, state_b = a.state(), b.state()
         assert state_a["router"] != state_b["router"]
         # Ask a's router about b's namespace, and b's about a's: nobody is there.

@@ -41,6 +41,7 @@ def collect_status(router: list[str], namespace: str, listen_s: float = 1.5) -> 
             "uptime_s": round(beat.uptime_s, 1) if beat else None,
             "counters": beat.counters if beat else {},
             "keys": beat.keys if beat else [],
+            "served": beat.served if beat else [],
         })
     return rows
 

@@ -318,7 +318,9 @@ class ServiceHealth(Message):
     )
     listen: list[Annotated[str, StringConstraints(max_length=256)]] = Field(default_factory=list, max_length=16)
     keys: list[Annotated[str, StringConstraints(max_length=256)]] = Field(default_factory=list, max_length=64)
-    """Key expressions the service subscribes to or serves (where malformed input is rejected)."""
+    """Key expressions the service subscribes to (where a malformed put is rejected)."""
+    served: list[Annotated[str, StringConstraints(max_length=256)]] = Field(default_factory=list, max_length=64)
+    """Key expressions the service answers queries on (where a malformed query is rejected)."""
     detail: Text = ""
 
 

@@ -50,14 +50,21 @@ class Counters:
 
 
 class Inbox(Generic[M]):
-    """Payloads received on one key, decoded on the service thread when read."""
+    """Payloads received on one key. Zenoh's callback only enqueues; the service thread decodes
+    everything as it arrives (so every malformed payload is counted), keeping the valid messages
+    for `drain()` and the newest for `latest()`."""
 
-    def __init__(self, key: str, model: type[M], fifo: bool, on_reject: Callable[[str, DecodeError], None], wake: threading.Event) -> None:
+    def __init__(self, key: str, model: type[M], fifo: bool, counters: Counters,
+                 on_reject: Callable[[str, DecodeError], None], wake: threading.Event) -> None:
         self.key = key
         self.model = model
-        self._raw: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=FIFO_DEPTH if fifo else 1)
+        depth = FIFO_DEPTH if fifo else 1
+        self._raw: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=depth)
+        self._ready: collections.deque[M] = collections.deque(maxlen=depth)
+        self._counters = counters
         self._on_reject = on_reject
         self._wake = wake
+        self._lock = threading.Lock()
         self._latest: M | None = None
         self._latest_at: float | None = None
         self.dropped = 0
@@ -69,31 +76,36 @@ class Inbox(Generic[M]):
         self._raw.append((time.monotonic(), payload))
         self._wake.set()
 
-    def drain(self) -> list[M]:
-        """Decode everything queued; malformed payloads are rejected and skipped."""
-        out: list[M] = []
-        while self._raw:
-            try:
+    def decode_pending(self) -> None:
+        """Decode what has arrived; malformed payloads are rejected (counted, logged) and skipped."""
+        with self._lock:
+            while self._raw:
                 received, payload = self._raw.popleft()
-            except IndexError:
-                break
-            try:
-                msg = codec.decode(payload, self.model)
-            except DecodeError as exc:
-                self._on_reject(self.key, exc)
-                continue
-            self._latest, self._latest_at = msg, received
-            out.append(msg)
+                try:
+                    msg = codec.decode(payload, self.model)
+                except DecodeError as exc:
+                    self._on_reject(self.key, exc)
+                    continue
+                self._counters.add("in")
+                self._latest, self._latest_at = msg, received
+                self._ready.append(msg)
+
+    def drain(self) -> list[M]:
+        """The valid messages received since the last drain, oldest first."""
+        self.decode_pending()
+        with self._lock:
+            out = list(self._ready)
+            self._ready.clear()
         return out
 
     def latest(self) -> M | None:
         """The newest valid message received so far (or None)."""
-        self.drain()
+        self.decode_pending()
         return self._latest
 
     def age(self) -> float:
         """Seconds since the newest valid message arrived (infinity if none)."""
-        self.drain()
+        self.decode_pending()
         return float("inf") if self._latest_at is None else time.monotonic() - self._latest_at
 
 
@@ -136,7 +148,7 @@ class Service:
 
     def subscribe(self, key: str, model: type[M], handler: Callable[[M], None] | None = None, *, fifo: bool = False) -> Inbox[M]:
         """Receive `model` messages on `key`; `handler` (if any) runs on the service thread."""
-        inbox: Inbox[M] = Inbox(key, model, fifo, self._reject, self._wake)
+        inbox: Inbox[M] = Inbox(key, model, fifo, self.counters, self._reject, self._wake)
         self._inboxes.append((inbox, handler))
         self._declared.append(self._session().declare_subscriber(key, lambda s: inbox.push(s.payload.to_bytes())))
         return inbox
@@ -175,10 +187,11 @@ class Service:
 
     # ----- lifecycle ------------------------------------------------------------------------
     def open(self) -> None:
-        """Open the Zenoh session, declare the liveliness token and call `setup()`."""
+        """Open the Zenoh session, call `setup()`, then declare the liveliness token."""
         self.session = zenoh.open(self.settings.zenoh.to_config())
-        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance)))
         self.setup()
+        # Declared last, so that "alive" means every subscriber and queryable is in place.
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance)))
         self._health_state = "ok"
         self._listen = self.listen_locators() if self.settings.zenoh.listen else []
         self.log.info("started", extra={"listen": self._listen, "namespace": self.keys.namespace})
@@ -277,9 +290,9 @@ class Service:
             self._answer(self._queries.popleft())
         for inbox, handler in self._inboxes:
             if handler is None:
+                inbox.decode_pending()  # polled by the service: validate and count now, keep for later
                 continue
             for msg in inbox.drain():
-                self.counters.add("in")
                 self._guard(inbox.key, handler, msg)
 
     def _answer(self, query: zenoh.Query) -> None:
@@ -290,6 +303,8 @@ class Service:
                 raise QueryError(f"nothing serves {key}")
             request_model, handler = server
             if request_model is None:
+                if query.payload is not None and len(query.payload.to_bytes()) > 0:
+                    raise DecodeError(f"query on {key} takes no payload")
                 reply = handler()
             else:
                 if query.payload is None:
@@ -335,7 +350,8 @@ class Service:
             uptime_s=time.monotonic() - self._started,
             counters=counters,
             listen=self._listen,
-            keys=[inbox.key for inbox, _ in self._inboxes] + list(self._servers),
+            keys=[inbox.key for inbox, _ in self._inboxes],
+            served=list(self._servers),
             detail=self._health_detail[:512],
         )
         try:

@@ -91,7 +91,7 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
         SteeringControl(**head(12), enabled=True, window_start=1, window_width=4),
         EpisodeCommand(**head(13), action="start", task="block_bowl", seed=7, instruction="pick up the block and place it in the bowl"),
         EpisodeEvent(**head(14), episode_id="ep-1", kind="success", task="block_bowl", seed=7, step=120, detail={"picked": "left", "path_efficiency": 0.71}),
-        ServiceHealth(**head(15), service="sim", instance="sim-0", state="ok", uptime_s=3.5, counters={"in": 4, "rejected": 1}, listen=["tcp/127.0.0.1:7447"], keys=["a/b"]),
+        ServiceHealth(**head(15), service="sim", instance="sim-0", state="ok", uptime_s=3.5, counters={"in": 4, "rejected": 1}, listen=["tcp/127.0.0.1:7447"], keys=["a/b"], served=["a/c"]),
     ]
 
 

@@ -68,10 +68,8 @@ class PolicyService(Service):
             return
         self._apply_engine()
         for msg in self._control_in.drain():
-            self.count("in")
             self.on_control(msg)
         for msg in self._steering_in.drain():
-            self.count("in")
             self.on_steering(msg)
 
     def _make_spec(self) -> PolicySpec:
