@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -13,6 +12,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from tokensteer_proto import fast as fastlib
+from tokensteer_proto.cache import cached_build
 from tokensteer_proto.errors import SpecMismatchError, TokenizationError
 from tokensteer_proto.messages import NormStats
 from tokensteer_proto.normalize import Normalizer
@@ -102,10 +102,13 @@ class PolicyEngine:
     @classmethod
     def from_settings(cls, s: PolicySettings) -> PolicyEngine:
         if s.backend == "tiny":
-            root = Path(s.tiny_dir) if s.tiny_dir else Path(tempfile.mkdtemp(prefix="tokensteer-tiny-"))
+            if s.tiny_dir:
+                root = Path(s.tiny_dir)
+                if not (root / "checkpoint" / "model.safetensors").is_file():
+                    build_tiny_checkpoint(root, seed=s.tiny_seed)
+            else:  # deterministic per seed, so built once and cached (~10 s on a laptop CPU)
+                root = cached_build(f"tiny-policy-seed{s.tiny_seed}-v1", lambda d: build_tiny_checkpoint(d, seed=s.tiny_seed))
             ckpt_dir = root / "checkpoint"
-            if not (ckpt_dir / "model.safetensors").is_file():
-                build_tiny_checkpoint(root, seed=s.tiny_seed)
             text_dir, fast_dir = root / TEXT_TOKENIZER_DIR, root / FAST_TOKENIZER_DIR
         else:
             ckpt_dir = Path(s.checkpoint)

@@ -26,7 +26,7 @@ class PolicySettings(ServiceSettings):
     stats_file: Path | None = None
     """Normalisation stats (JSON {"action": {"q01": ...}, "observation.state": {...}}); default: found in the checkpoint."""
     tiny_dir: Path | None = None
-    """Where the tiny backend writes its checkpoint (default: a temporary directory)."""
+    """Where the tiny backend writes its checkpoint (default: built once into `$TOKENSTEER_CACHE`)."""
     tiny_seed: int = 0
     device: str = "auto"
     """`auto` (CUDA if present, else CPU), `cpu`, `cuda`, `cuda:1`."""

@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from tokensteer_proto.cache import cache_dir
 from tokensteer_proto.robot import PandaDescription
 
 CACHE_VERSION = 3
@@ -25,11 +26,6 @@ class VisualPart:
 
     path: Path
     rgba: tuple[float, float, float, float]
-
-
-def cache_dir() -> Path:
-    """Where converted meshes are kept."""
-    return Path(os.environ.get("TOKENSTEER_CACHE", Path.home() / ".cache" / "tokensteer"))
 
 
 def visual_parts(desc: PandaDescription, link: str, root: Path | None = None) -> list[VisualPart]:
