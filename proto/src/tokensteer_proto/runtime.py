@@ -146,6 +146,13 @@ class Service:
     def teardown(self) -> None:
         """Release the service's own resources; called once before the session closes."""
 
+    def poll(self) -> None:
+        """Work to do whenever the loop wakes: after any arrival, `wake()`, tick or heartbeat."""
+
+    def wake(self) -> None:
+        """Wake the service loop now (safe from any thread): e.g. a worker thread queued work."""
+        self._wake.set()
+
     def subscribe(self, key: str, model: type[M], handler: Callable[[M], None] | None = None, *, fifo: bool = False) -> Inbox[M]:
         """Receive `model` messages on `key`; `handler` (if any) runs on the service thread."""
         inbox: Inbox[M] = Inbox(key, model, fifo, self.counters, self._reject, self._wake)
@@ -280,6 +287,7 @@ class Service:
                 self._guard("tick", self.tick, time.time())
                 next_tick = max(next_tick + period, time.monotonic())
             self._dispatch()
+            self._guard("poll", self.poll)
             deadline = min(next_beat, next_tick) if period is not None else next_beat
             timeout = max(0.0, deadline - time.monotonic())
             if self._wake.wait(timeout):

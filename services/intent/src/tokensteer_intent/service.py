@@ -2,7 +2,7 @@
 
 Each plugin runs `samples()` in a thread of its own that only puts what it yields on a queue
 (with back-pressure: a fast replay waits instead of losing samples). The service thread drains
-the queue at `poll_hz`, validates each sample (`IntentError` -> counted, logged, skipped), publishes
+the queue as soon as a plugin queues a sample, validates each sample (`IntentError` -> counted, logged, skipped), publishes
 it on `keys.intent_raw(source)`, feeds the filter and publishes `DirectionIntent` on
 `keys.intent_direction` at a steady rate while active and once (then at `idle_rate_hz`) on release.
 """
@@ -45,8 +45,9 @@ class IntentSettings(ServiceSettings):
     """Kalman filter and gate (`TOKENSTEER_FILTER__DWELL_S=0.2`, ...)."""
     output: OutputSettings = Field(default_factory=OutputSettings)
     """Publishing rates (`TOKENSTEER_OUTPUT__RATE_HZ=20`, ...)."""
-    poll_hz: float = Field(default=200.0, gt=0.0, le=2000.0)
-    """How often the service thread drains the plugin queue (bounds the added latency: 1/poll_hz)."""
+    poll_hz: float = Field(default=50.0, gt=0.0, le=2000.0)
+    """Rate of the filter's clock (release timeouts, the steady re-send rate); samples themselves are
+    handled as soon as a plugin queues them."""
     queue_size: int = Field(default=1024, ge=1, le=1_000_000)
     """Samples waiting for the service thread; a full queue makes plugins wait."""
     publish_raw: bool = True
@@ -145,22 +146,26 @@ class IntentService(Service):
         while not ctx.stop.is_set():
             try:
                 self._queue.put((name, obj, time.time()), timeout=0.1)
+                self.wake()  # handled at once, not at the next tick
                 return True
             except queue.Full:
                 continue
         return False
 
     # ----- service thread -------------------------------------------------------------------
-    def tick(self, now: float) -> None:
-        if self._health_pending:  # the base class marks itself ok after setup(); say what failed
-            self._health_pending = False
-            self._update_health()
+    def poll(self) -> None:
         while True:
             try:
                 name, obj, received = self._queue.get_nowait()
             except queue.Empty:
                 break
             self._handle(name, obj, received)
+
+    def tick(self, now: float) -> None:
+        if self._health_pending:  # the base class marks itself ok after setup(); say what failed
+            self._health_pending = False
+            self._update_health()
+        self.poll()
         self._send(self.pipeline.poll(time.time()))
 
     def _handle(self, name: str, obj: object, received: float) -> None:
