@@ -36,7 +36,7 @@ services:
     command: ["python", "-m", "tokensteer_intent"]
     environment:
       <<: *service-env
-      TOKENSTEER_INTENT_PLUGINS: ${TOKENSTEER_INTENT_PLUGINS:-}
+      TOKENSTEER_INTENT_PLUGINS: ${TOKENSTEER_INTENT_PLUGINS:-none}  # containers have no keyboard
     depends_on: [router]
     labels: {tokensteer.service: "true"}
 
