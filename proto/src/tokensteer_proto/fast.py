@@ -9,6 +9,22 @@ coefficients, raise `TokenizationError` — nothing is clipped, padded or zero-f
 `save(dir)` writes a directory that both `FastTokenizer.load(dir)` and
 `transformers.AutoProcessor.from_pretrained(dir, trust_remote_code=True)` (hence LeRobot's
 pi0-FAST) read; `to_blob`/`load_blob` carry it as `PolicySpec.tokenizer_files`.
+
+Two layouts load:
+- tokensteer's (`"format": "tokensteer-fast-1"` in processor_config.json): a character-level BPE,
+  one character per coefficient, fitted by `fit`.
+- the public FAST processor's (`physical-intelligence/fast`: no `format` key; scale, vocab_size,
+  min_token and, often null, time_horizon / action_dim in processor_config.json or
+  preprocessor_config.json; a `PreTrainedTokenizerFast` tokenizer.json whose BPE is byte-level).
+  A byte-level token is a byte string that may hold part of a multi-byte UTF-8 character, so a
+  chunk is the strict UTF-8 decode of its tokens' concatenated bytes. `encode` gives the ids the
+  public processor's `__call__` gives (its BPE on the same chr()-mapped text), checked to decode
+  back exactly (a BPE seeded with fewer than 324 characters may lack the byte tokens of
+  characters absent from its data, and would drop those bytes; the public one, seeded with 709,
+  has all 256); `max_token`, absent from the public config, is the top of the contiguous run
+  chr(0), chr(1), ... the public `fit` seeds the vocabulary with (the coefficient range it was
+  trained on). Its processor code (`processing_action_tokenizer.py`) is never read, carried or
+  written.
 """
 
 from __future__ import annotations
@@ -24,26 +40,68 @@ from tokenizers import Tokenizer, decoders, models, trainers
 from . import fast_processor as fp
 from .errors import SpecMismatchError, TokenizationError
 
-BLOB_FILES = (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE, fp.PROCESSOR_FILE)
-"""The files of a tokenizer directory, and the only names `load_blob`/`write_blob` accept."""
+PREPROCESSOR_CONFIG = "preprocessor_config.json"
+"""The other name a public-layout processor config may have (exactly one config per directory)."""
+TOKENIZER_CONFIG = "tokenizer_config.json"
+SPECIAL_TOKENS_MAP = "special_tokens_map.json"
+TOKENSTEER_FILES = (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE, fp.PROCESSOR_FILE)
+"""The files of a tokensteer-format tokenizer directory."""
+BLOB_FILES = TOKENSTEER_FILES + (PREPROCESSOR_CONFIG, TOKENIZER_CONFIG, SPECIAL_TOKENS_MAP)
+"""The only names `load_blob`/`write_blob` accept (no code but this package's own processor)."""
 MAX_BLOB_BYTES = 2 * 1024 * 1024
+
+
+def byte_decoder() -> dict[str, int]:
+    """The byte-level BPE's printable character -> byte table (GPT-2's; inverse of the encoder)."""
+    printable = [*range(ord("!"), ord("~") + 1), *range(ord("\u00a1"), ord("\u00ac") + 1),
+                 *range(ord("\u00ae"), ord("\u00ff") + 1)]
+    chars = printable[:]
+    extra = 0
+    for b in range(256):
+        if b not in printable:
+            printable.append(b)
+            chars.append(256 + extra)
+            extra += 1
+    return {chr(c): b for b, c in zip(printable, chars)}
+
+
+def _decoder_kind(bpe: Tokenizer) -> str | None:
+    """The BPE decoder's kind: ByteLevel, Fuse, None (no decoder) or the unsupported type(s)."""
+    decoder = json.loads(bpe.to_str()).get("decoder") or {}
+    kind = decoder.get("type")
+    if kind == "Sequence":
+        kinds = {d.get("type") for d in decoder.get("decoders", [])}
+        kind = "ByteLevel" if "ByteLevel" in kinds else ("Fuse" if kinds <= {"Fuse"} else ",".join(sorted(map(str, kinds))))
+    return kind
 
 
 class FastTokenizer:
     """A fitted FAST tokenizer for H x D chunks (values normally normalised into [-1, 1])."""
 
     def __init__(self, bpe: Tokenizer, *, scale: float, min_token: int, max_token: int,
-                 time_horizon: int, action_dim: int) -> None:
+                 time_horizon: int | None, action_dim: int | None, byte_level: bool = False,
+                 vocab_size: int | None = None, config: dict | None = None,
+                 files: dict[str, bytes] | None = None) -> None:
+        """`byte_level=True` (public layout, see the module docstring) takes the config's
+        `vocab_size` (ids the BPE lacks, special tokens and tokens no encoding produces are
+        unknown ids), the original `config` and data `files` (what `to_blob` carries)."""
         if not (scale > 0 and math.isfinite(scale)) or min_token > 0 or max_token < 0:
             raise TokenizationError(f"bad tokenizer parameters: scale={scale}, tokens [{min_token}, {max_token}]")
-        if time_horizon < 1 or action_dim < 1:
+        if (time_horizon is None) != (action_dim is None) or (time_horizon is not None and (time_horizon < 1 or action_dim < 1)):
             raise TokenizationError(f"bad chunk shape ({time_horizon}, {action_dim})")
         self.bpe = bpe
         self.scale = float(scale)
         self.min_token = int(min_token)
         self.max_token = int(max_token)
-        self.time_horizon = int(time_horizon)
-        self.action_dim = int(action_dim)
+        self.time_horizon = None if time_horizon is None else int(time_horizon)
+        """None for a public tokenizer whose config leaves the shape open (pass it to `load_blob`)."""
+        self.action_dim = None if action_dim is None else int(action_dim)
+        self.byte_level = bool(byte_level)
+        self._config = config
+        self._files = files
+        if self.byte_level:
+            self._init_byte_level(vocab_size)
+            return
         alphabet = self.max_token - self.min_token + 1
         codes: list[np.ndarray] = []
         for i in range(bpe.get_vocab_size()):
@@ -56,6 +114,26 @@ class FastTokenizer:
             codes.append(values + self.min_token)
         self._codes = codes
         self._counts = np.array([c.shape[0] for c in codes], dtype=np.int64)
+        self._bytes: list[bytes | None] = [bpe.id_to_token(i).encode("utf-8") for i in range(len(codes))]
+
+    def _init_byte_level(self, vocab_size: int | None) -> None:
+        size = int(vocab_size) if vocab_size is not None else self.bpe.get_vocab_size()
+        if self.bpe.get_vocab_size() > size:
+            raise TokenizationError(f"BPE has {self.bpe.get_vocab_size()} ids, the config's vocab_size is {size}")
+        table = byte_decoder()
+        special = set(self.bpe.get_added_tokens_decoder())
+        out: list[bytes | None] = []
+        for i in range(size):
+            text = self.bpe.id_to_token(i)
+            if not text or i in special or any(ch not in table for ch in text):
+                out.append(None)  # no token, a special token, or a seeded raw character: never encoded
+            else:
+                out.append(bytes(table[ch] for ch in text))
+        if not any(b is not None for b in out):
+            raise TokenizationError("byte-level BPE has no byte tokens")
+        self._bytes = out
+        self._codes = []
+        self._counts = None
 
     # ----------------------------------------------------------------- fitting
     @classmethod
@@ -86,20 +164,34 @@ class FastTokenizer:
     @property
     def vocab_size(self) -> int:
         """Number of FAST token ids (0 .. vocab_size-1)."""
-        return len(self._codes)
+        return len(self._bytes)
+
+    def token_bytes(self) -> list[bytes]:
+        """The byte string each id stands for: its text's UTF-8 (character-level) or its raw bytes
+        (byte-level); b"" for ids that are not action tokens. What the policy's codec reads."""
+        return [b or b"" for b in self._bytes]
+
+    def _char_level(self, what: str) -> None:
+        if self.byte_level:
+            raise TokenizationError(f"{what}: byte-level tokens can hold part of a coefficient; use token_bytes()")
 
     def coefficient_counts(self) -> np.ndarray:
-        """(vocab_size,) int64: how many DCT coefficients each token id expands to."""
+        """(vocab_size,) int64: how many DCT coefficients each token id expands to (character-level only)."""
+        self._char_level("coefficient_counts")
         return self._counts.copy()
 
     def token_coefficients(self, token_id: int) -> np.ndarray:
-        """The quantised coefficients (already shifted back by min_token) token `token_id` stands for."""
+        """The quantised coefficients (already shifted back by min_token) token `token_id` stands for
+        (character-level only)."""
+        self._char_level("token_coefficients")
         if not 0 <= token_id < self.vocab_size:
             raise TokenizationError(f"token id {token_id} outside [0, {self.vocab_size})")
         return self._codes[token_id].copy()
 
     # ------------------------------------------------------- encode / decode
     def _check_shape(self, chunk: np.ndarray) -> None:
+        if self.time_horizon is None and chunk.ndim == 2 and min(chunk.shape) >= 1:
+            return  # a public tokenizer loaded without a shape takes any (H, D) chunk, as its processor does
         if chunk.shape != (self.time_horizon, self.action_dim):
             raise SpecMismatchError(f"chunk of shape {chunk.shape}, tokenizer is for "
                                     f"({self.time_horizon}, {self.action_dim})")
@@ -117,9 +209,19 @@ class FastTokenizer:
         return coeff
 
     def encode(self, chunk: np.ndarray) -> np.ndarray:
-        """(H, D) chunk -> int64 FAST token ids. Raises TokenizationError / SpecMismatchError."""
-        text = fp.to_text(self.coefficients(chunk), self.min_token)
-        return np.asarray(self.bpe.encode(text).ids, dtype=np.int64)
+        """(H, D) chunk -> int64 FAST token ids. Raises TokenizationError / SpecMismatchError.
+        Byte-level ids are checked to decode back to the chunk's coefficients (a BPE without some
+        byte would otherwise drop it silently)."""
+        coeff = self.coefficients(chunk)
+        ids = np.asarray(self.bpe.encode(fp.to_text(coeff, self.min_token)).ids, dtype=np.int64)
+        if self.byte_level:
+            try:
+                back = self.decode_coefficients(ids, *coeff.shape)
+            except TokenizationError as exc:
+                raise TokenizationError(f"the byte-level BPE cannot encode this chunk exactly: {exc}") from exc
+            if not np.array_equal(back, coeff):
+                raise TokenizationError("the byte-level BPE cannot encode this chunk exactly")
+        return ids
 
     def decode_coefficients(self, ids: np.ndarray | list[int], horizon: int | None = None,
                             dim: int | None = None, *, relaxed: bool = False) -> np.ndarray:
@@ -127,22 +229,48 @@ class FastTokenizer:
         dropped and the coefficients truncated/zero-padded to H*D, as LeRobot's relaxed mode)."""
         horizon = self.time_horizon if horizon is None else int(horizon)
         dim = self.action_dim if dim is None else int(dim)
+        if horizon is None or dim is None:
+            raise TokenizationError("this tokenizer's config leaves the chunk shape open: pass horizon and dim")
         arr = np.asarray(ids)
         if arr.ndim != 1 or (arr.size and arr.dtype.kind not in "iu"):
             raise TokenizationError(f"ids must be a flat integer sequence, got dtype {arr.dtype} shape {arr.shape}")
         bad = (arr < 0) | (arr >= self.vocab_size)
+        if self.byte_level and not bad.all():
+            bad[~bad] = [self._bytes[i] is None for i in arr[~bad].tolist()]
         if bad.any():
             if not relaxed:
                 raise TokenizationError(f"unknown token id(s) {arr[bad][:5].tolist()} (vocab {self.vocab_size})")
             arr = arr[~bad]
         n = horizon * dim
-        parts = [self._codes[i] for i in arr.tolist()]
-        flat = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        if self.byte_level:
+            flat = self._byte_level_coefficients(arr.tolist(), relaxed)
+        else:
+            parts = [self._codes[i] for i in arr.tolist()]
+            flat = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
         if flat.shape[0] != n:
             if not relaxed:
                 raise TokenizationError(f"{arr.size} ids decode to {flat.shape[0]} coefficients, expected {horizon}x{dim}={n}")
             flat = np.pad(flat[:n], (0, max(0, n - flat.shape[0])))
         return flat.reshape(horizon, dim)
+
+    def _byte_level_coefficients(self, ids: list[int], relaxed: bool) -> np.ndarray:
+        """Byte tokens -> flat coefficients: strict UTF-8, the BPE's own decode agreeing (what
+        LeRobot decodes with), every coefficient inside [min_token, max_token]."""
+        data = b"".join(self._bytes[i] for i in ids)
+        try:
+            text = data.decode("utf-8", errors="strict")
+        except UnicodeDecodeError as exc:
+            if not relaxed:
+                raise TokenizationError(f"FAST bytes are not valid UTF-8 ({exc.reason} at byte {exc.start})") from exc
+            text = data.decode("utf-8", errors="replace")  # what the tokenizer's lossy decode gives
+        flat = fp.from_text(text, self.min_token)
+        if not relaxed:
+            if self.bpe.decode(ids, skip_special_tokens=False) != text:
+                raise TokenizationError("the BPE's own decode differs from the tokens' bytes")
+            if flat.size and (flat.min() < self.min_token or flat.max() > self.max_token):
+                raise TokenizationError(f"ids decode to coefficients in [{flat.min()}, {flat.max()}], outside the "
+                                        f"tokenizer's [{self.min_token}, {self.max_token}]")
+        return flat
 
     def decode(self, ids: np.ndarray | list[int], horizon: int | None = None, dim: int | None = None,
                *, relaxed: bool = False) -> np.ndarray:
@@ -151,7 +279,9 @@ class FastTokenizer:
 
     # -------------------------------------------------------- save / load
     def config(self) -> dict:
-        """The processor_config.json contents."""
+        """The processor_config.json contents (a byte-level tokenizer's: as loaded)."""
+        if self._config is not None:
+            return dict(self._config)
         return {
             "processor_class": fp.PROCESSOR_CLASS,
             "auto_map": {"AutoProcessor": f"{fp.PROCESSOR_FILE[:-3]}.{fp.PROCESSOR_CLASS}"},
@@ -165,7 +295,10 @@ class FastTokenizer:
         }
 
     def to_blob(self) -> dict[str, bytes]:
-        """The tokenizer directory as file name -> bytes (for `PolicySpec.tokenizer_files`)."""
+        """The tokenizer directory as file name -> bytes (for `PolicySpec.tokenizer_files`); a
+        byte-level tokenizer's data files as loaded (no processor code)."""
+        if self._files is not None:
+            return dict(self._files)
         source = resources.files("tokensteer_proto").joinpath("fast_processor.py").read_bytes()
         return {
             fp.PROCESSOR_CONFIG: json.dumps(self.config(), indent=2).encode(),
@@ -178,16 +311,14 @@ class FastTokenizer:
         return write_blob(self.to_blob(), directory)
 
     @classmethod
-    def load(cls, directory: str | Path) -> FastTokenizer:
-        """Read a directory written by `save`."""
+    def load(cls, directory: str | Path, *, time_horizon: int | None = None,
+             action_dim: int | None = None) -> FastTokenizer:
+        """Read a directory written by `save`, or one in the public FAST processor's layout."""
         root = Path(directory)
-        files = {}
-        for name in (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE):
-            try:
-                files[name] = (root / name).read_bytes()
-            except OSError as exc:
-                raise TokenizationError(f"tokenizer directory {root} lacks {name}: {exc}") from exc
-        return load_blob(files)
+        if not (root / fp.TOKENIZER_FILE).is_file():
+            raise TokenizationError(f"tokenizer directory {root} lacks {fp.TOKENIZER_FILE}")
+        names = [n for n in BLOB_FILES if n != fp.PROCESSOR_FILE and (root / n).is_file()]
+        return load_blob({n: (root / n).read_bytes() for n in names}, time_horizon=time_horizon, action_dim=action_dim)
 
     def fingerprint(self) -> str:
         """Short hash of the config and vocabulary (equal tokenizers, equal fingerprints)."""
@@ -207,28 +338,87 @@ def _check_names(files: dict[str, bytes]) -> None:
 
 
 def to_blob(directory: str | Path) -> dict[str, bytes]:
-    """Read a saved tokenizer directory into file name -> bytes (validated by loading it)."""
+    """Read a tokenizer directory into file name -> bytes (validated by loading it). Only the
+    known names are read: a public directory's `processing_action_tokenizer.py` stays behind."""
     root = Path(directory)
     files = {name: (root / name).read_bytes() for name in BLOB_FILES if (root / name).is_file()}
     load_blob(files)
     return files
 
 
-def load_blob(files: dict[str, bytes]) -> FastTokenizer:
-    """Build a FastTokenizer from file name -> bytes, without touching the disk."""
+def _shape(cfg: dict, time_horizon: int | None, action_dim: int | None) -> tuple[int | None, int | None]:
+    """The chunk shape from the config, filled in (never overridden) by the caller's."""
+    out = []
+    for key, given in (("time_horizon", time_horizon), ("action_dim", action_dim)):
+        have = cfg.get(key)
+        if have is not None and given is not None and int(have) != int(given):
+            raise SpecMismatchError(f"tokenizer config has {key}={have}, expected {given}")
+        out.append(int(have) if have is not None else (None if given is None else int(given)))
+    return out[0], out[1]
+
+
+def _alphabet_top(bpe: Tokenizer) -> int:
+    """Largest k with chr(0) .. chr(k) all single-character tokens (the public fit's seeded alphabet)."""
+    vocab = bpe.get_vocab()
+    k = -1
+    while chr(k + 1) in vocab:
+        k += 1
+    if k < 0:
+        raise TokenizationError("byte-level BPE lacks chr(0): not seeded with the coefficient alphabet; "
+                                "put max_token in its processor config")
+    return k
+
+
+def _load_byte_level(files: dict[str, bytes], config_name: str, cfg: dict, bpe: Tokenizer,
+                     time_horizon: int | None, action_dim: int | None) -> FastTokenizer:
+    """The public FAST processor's layout (see the module docstring)."""
+    kind = _decoder_kind(bpe)
+    if kind != "ByteLevel":
+        raise TokenizationError(f"tokenizer config has no 'format' (the public FAST layout) but its BPE decoder "
+                                f"is {kind!r}, not ByteLevel")
+    if json.loads(bpe.to_str()).get("model", {}).get("type") != "BPE":
+        raise TokenizationError("the public FAST layout needs a BPE model")
+    for name in (TOKENIZER_CONFIG, SPECIAL_TOKENS_MAP):
+        if name in files:
+            extra = json.loads(bytes(files[name]).decode())
+            if not isinstance(extra, dict) or "auto_map" in extra:
+                raise TokenizationError(f"{name} must be a JSON object that points at no code")
+    missing = [k for k in ("scale", "min_token", "vocab_size") if cfg.get(k) is None]
+    if missing:
+        raise TokenizationError(f"{config_name} lacks {missing}")
+    min_token = int(cfg["min_token"])
+    max_token = int(cfg["max_token"]) if cfg.get("max_token") is not None else min_token + _alphabet_top(bpe)
+    horizon, dim = _shape(cfg, time_horizon, action_dim)
+    data = {n: bytes(files[n]) for n in files if n != fp.PROCESSOR_FILE}
+    return FastTokenizer(bpe, scale=float(cfg["scale"]), min_token=min_token, max_token=max_token,
+                         time_horizon=horizon, action_dim=dim, byte_level=True, vocab_size=int(cfg["vocab_size"]),
+                         config=cfg, files=data)
+
+
+def load_blob(files: dict[str, bytes], *, time_horizon: int | None = None,
+              action_dim: int | None = None) -> FastTokenizer:
+    """Build a FastTokenizer from file name -> bytes, without touching the disk. Either layout
+    (module docstring); `time_horizon`/`action_dim` fill a public config's null shape and must
+    agree with a shape the config states (SpecMismatchError otherwise)."""
     _check_names(files)
-    for name in (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE):
-        if name not in files:
-            raise TokenizationError(f"tokenizer files lack {name}")
+    configs = [n for n in (fp.PROCESSOR_CONFIG, PREPROCESSOR_CONFIG) if n in files]
+    if len(configs) != 1:
+        raise TokenizationError(f"tokenizer files need exactly one of {fp.PROCESSOR_CONFIG}, {PREPROCESSOR_CONFIG}")
+    if fp.TOKENIZER_FILE not in files:
+        raise TokenizationError(f"tokenizer files lack {fp.TOKENIZER_FILE}")
     try:
-        cfg = json.loads(files[fp.PROCESSOR_CONFIG])
-        if cfg.get("format") != fp.FORMAT:
-            raise TokenizationError(f"tokenizer format {cfg.get('format')!r}, expected {fp.FORMAT!r}")
+        cfg = json.loads(files[configs[0]])
+        if not isinstance(cfg, dict):
+            raise TokenizationError(f"{configs[0]} is not a JSON object")
         bpe = Tokenizer.from_str(bytes(files[fp.TOKENIZER_FILE]).decode())
+        if "format" not in cfg:
+            return _load_byte_level(files, configs[0], cfg, bpe, time_horizon, action_dim)
+        if cfg.get("format") != fp.FORMAT or configs[0] != fp.PROCESSOR_CONFIG:
+            raise TokenizationError(f"tokenizer format {cfg.get('format')!r} in {configs[0]}, expected {fp.FORMAT!r}")
+        horizon, dim = _shape(cfg, time_horizon, action_dim)
         tok = FastTokenizer(bpe, scale=float(cfg["scale"]), min_token=int(cfg["min_token"]),
-                            max_token=int(cfg["max_token"]), time_horizon=int(cfg["time_horizon"]),
-                            action_dim=int(cfg["action_dim"]))
-    except TokenizationError:
+                            max_token=int(cfg["max_token"]), time_horizon=horizon, action_dim=dim)
+    except (TokenizationError, SpecMismatchError):
         raise
     except Exception as exc:  # json, tokenizers and int() raise assorted types
         raise TokenizationError(f"invalid tokenizer files: {type(exc).__name__}: {exc}") from exc
@@ -239,11 +429,21 @@ def load_blob(files: dict[str, bytes]) -> FastTokenizer:
 
 def write_blob(files: dict[str, bytes], directory: str | Path) -> Path:
     """Write file name -> bytes into `directory` (validated first). The processor source written is
-    always this package's own `fast_processor.py`, whatever the blob carries."""
-    load_blob(files)
+    always this package's own `fast_processor.py`, whatever the blob carries. A byte-level blob's
+    data files are written as they came, except its config: written as processor_config.json with
+    `auto_map` pointed at this package's processor (which reads byte-level tokenizers too) and
+    `max_token` filled in, so `AutoProcessor` loads it without the sender's code."""
+    tok = load_blob(files)
     root = Path(directory)
     root.mkdir(parents=True, exist_ok=True)
-    blob = {name: files[name] for name in (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE)}
+    if tok.byte_level:
+        cfg = tok.config()
+        cfg.update(processor_class=fp.PROCESSOR_CLASS, max_token=tok.max_token,
+                   auto_map={"AutoProcessor": f"{fp.PROCESSOR_FILE[:-3]}.{fp.PROCESSOR_CLASS}"})
+        blob = {name: files[name] for name in (fp.TOKENIZER_FILE, TOKENIZER_CONFIG, SPECIAL_TOKENS_MAP) if name in files}
+        blob[fp.PROCESSOR_CONFIG] = json.dumps(cfg, indent=2).encode()
+    else:
+        blob = {name: files[name] for name in (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE)}
     # The processor file is code that AutoProcessor runs: always write our own, never the sender's.
     blob[fp.PROCESSOR_FILE] = resources.files("tokensteer_proto").joinpath("fast_processor.py").read_bytes()
     for name, data in blob.items():

@@ -136,3 +136,44 @@ def test_spec_checks(policy_spec):
     other = fast.FastTokenizer.fit(np.zeros((4, 5, 8)), vocab_size=200)
     with pytest.raises(SpecMismatchError):
         SteeringSpec.from_policy_spec(policy_spec.model_copy(update={"tokenizer_files": other.to_blob()}))
+
+
+@pytest.fixture(scope="module")
+def byte_level_spec(policy_spec, tmp_path_factory):
+    """The synthetic spec with a stand-in for the public FAST tokenizer (byte-level BPE, public
+    layout, null shape in its config) fitted on its normalised chunks, as a policy would announce it."""
+    pytest.importorskip("transformers")
+    from tokensteer_kinematics.synthetic import smooth_raw_chunks
+    from tokensteer_proto.fast_standin import build_public_standin
+    from tokensteer_proto.normalize import Normalizer
+
+    norm = Normalizer.from_spec(policy_spec)
+    data = norm.normalize(smooth_raw_chunks(np.random.default_rng(1), 400, 10))
+    data = np.concatenate([data, np.ones((2, 10, 8)), -np.ones((2, 10, 8))])  # the full range, as steering uses
+    root = build_public_standin(tmp_path_factory.mktemp("public_fast"), data, scale=60.0, vocab_size=450)
+    return policy_spec.model_copy(update={"tokenizer_files": fast.to_blob(root), "spec_version": "byte-level-1"}), root
+
+
+def test_steering_tokens_with_a_byte_level_spec_decode_to_the_chunk(byte_level_spec):
+    import os
+
+    from transformers import AutoProcessor
+
+    spec, root = byte_level_spec
+    compiled = SteeringSpec.from_policy_spec(spec)
+    tok = compiled.tokenizer
+    assert tok.byte_level and (tok.time_horizon, tok.action_dim) == (10, 8)
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    public = AutoProcessor.from_pretrained(str(root), trust_remote_code=True, local_files_only=True)
+    split = 0
+    for i, q in enumerate(random_reachable_q(np.random.default_rng(2), 6)):
+        for direction in ("left", "right", "up", "down", "forward", "back"):
+            msg = steering_tokens(direction, None, 0.3 + 0.1 * i, q, float(i % 2), compiled, now=0.0)
+            normalised = compiled.normalizer.normalize(msg.chunk)
+            assert np.array_equal(tok.decode_coefficients(msg.ids), tok.coefficients(normalised))
+            back = compiled.normalizer.unnormalize(tok.decode(msg.ids))
+            width = np.asarray(spec.stats.q99) - np.asarray(spec.stats.q01)
+            assert np.all(np.abs(back - msg.chunk) <= np.sqrt(10) * 0.5 / 60.0 * width / 2 + 1e-9)
+            assert msg.ids.tolist() == public(normalised[None])[0]  # the public processor's own ids
+            split += sum(1 for t in msg.ids if (b := tok.token_bytes()[t]) and b[-1] >= 0xC0)
+    assert split > 0  # some tokens end inside a 2-byte coefficient character

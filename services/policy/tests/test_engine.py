@@ -46,3 +46,37 @@ def test_stats_from_lerobot_processor_files(tiny_ckpt, tmp_path):
     for feature in ("action", "observation.state"):
         for k in ("q01", "q99"):
             np.testing.assert_allclose(got[feature][k], ref[feature][k], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def public_fast_dir(tmp_path_factory):
+    """A stand-in for the public FAST tokenizer (byte-level BPE, public layout) with the tiny
+    checkpoint's 256 FAST ids; scale 25 makes coefficients up to ±79, so 2-byte characters occur."""
+    pytest.importorskip("transformers")
+    from tokensteer_policy.tiny import random_chunks
+    from tokensteer_proto.fast_standin import build_public_standin
+
+    data = np.concatenate([random_chunks(400, 10, 8, seed=3), np.ones((2, 10, 8)), -np.ones((2, 10, 8))])
+    return build_public_standin(tmp_path_factory.mktemp("public_fast"), data, scale=25.0, vocab_size=256)
+
+
+def test_engine_serves_a_public_byte_level_fast_tokenizer(tiny_ckpt, public_fast_dir):
+    from tokensteer_policy.engine import check_fast_blob
+    from tokensteer_policy.lerobot_backend import CheckpointError
+
+    engine = PolicyEngine.from_settings(PolicySettings(backend="checkpoint", checkpoint=tiny_ckpt.root,
+                                                       fast_tokenizer=public_fast_dir, device="cpu"))
+    assert "processing_action_tokenizer.py" not in engine.tokenizer_files  # never the sender's code
+    tok = fast.load_blob(dict(engine.tokenizer_files), time_horizon=engine.horizon, action_dim=engine.action_dim)
+    assert tok.byte_level and tok.token_bytes() == engine.codec.token_bytes
+    assert type(engine.model.policy.action_tokenizer).__name__ == "UniversalActionProcessor"
+    chunk = constant_chunk(7, amp=0.3)
+    ids = tok.encode(chunk).tolist()
+    assert ids == engine.model.policy.action_tokenizer(chunk[None])[0]  # the policy's own processor agrees
+    forced = engine.infer(make_obs(3), ids, b=0, w=len(ids))  # the whole steering chunk forced
+    assert forced.chunk.valid and forced.result.fast_ids.tolist()[: len(ids)] == ids
+    np.testing.assert_allclose(forced.chunk.normalized, tok.decode(ids), atol=1e-12)
+    steered = engine.infer(make_obs(4), ids, b=0, w=3)  # free decoding after the window, grammar on
+    assert steered.chunk.valid, steered.chunk.reason
+    with pytest.raises(CheckpointError, match="differ"):
+        check_fast_blob(fast.FastTokenizer.load(tiny_ckpt.fast_tokenizer).to_blob(), engine.codec)

@@ -60,7 +60,8 @@ class SteeringSpec:
             raise SpecMismatchError(f"action space {spec.action_space!r} is not joint_velocity")
         if spec.action_dim != N_JOINTS + 1:
             raise SpecMismatchError(f"action_dim {spec.action_dim}; steering needs 7 joint velocities + gripper = 8")
-        tok = fast.load_blob(dict(spec.tokenizer_files))
+        # the shape fills a public (byte-level) FAST config's null time_horizon / action_dim
+        tok = fast.load_blob(dict(spec.tokenizer_files), time_horizon=spec.horizon, action_dim=spec.action_dim)
         if (tok.time_horizon, tok.action_dim) != (spec.horizon, spec.action_dim):
             raise SpecMismatchError(f"tokenizer is for ({tok.time_horizon}, {tok.action_dim}) chunks, "
                                     f"spec says ({spec.horizon}, {spec.action_dim})")

@@ -50,12 +50,27 @@ def read_stats(checkpoint: Path, stats_file: Path | None = None) -> dict[str, di
 
 
 def fast_blob(directory: Path) -> dict[str, bytes]:
-    """The FAST processor directory as `PolicySpec.tokenizer_files` (tokensteer format)."""
+    """The FAST processor directory as `PolicySpec.tokenizer_files`: tokensteer's format or the
+    public FAST processor's byte-level layout (its data files only, never its code)."""
     try:
         return fastlib.to_blob(directory)
     except (TokenizationError, OSError) as exc:
-        raise CheckpointError(f"FAST tokenizer {directory} is not in the tokensteer format ({exc}); convert it "
-                              "(docs/policy.md) so other services can encode steering tokens") from exc
+        raise CheckpointError(f"FAST tokenizer {directory} is neither in the tokensteer format nor in the public "
+                              f"FAST processor's layout ({exc}); other services could not encode steering tokens") from exc
+
+
+def check_fast_blob(files: dict[str, bytes], codec: ActionCodec) -> None:
+    """The spec's tokenizer files must be the tokenizer the policy decodes with (same scale,
+    min_token and byte string for every id), so steering chunks encoded from them are the
+    policy's own tokens."""
+    try:
+        tok = fastlib.load_blob(files, time_horizon=codec.horizon, action_dim=codec.action_dim)
+    except (TokenizationError, SpecMismatchError) as exc:
+        raise CheckpointError(f"FAST tokenizer files do not load for ({codec.horizon}, {codec.action_dim}) chunks: {exc}") from exc
+    if (tok.scale, tok.min_token) != (codec.scale, codec.min_token) or tok.token_bytes() != codec.token_bytes:
+        raise CheckpointError("the FAST tokenizer files differ from the FAST processor the policy loaded "
+                              f"(scale {tok.scale} vs {codec.scale}, min_token {tok.min_token} vs {codec.min_token}, "
+                              f"{tok.vocab_size} vs {codec.vocab_size} ids, or the ids' bytes)")
 
 
 @dataclass
@@ -138,6 +153,7 @@ class PolicyEngine:
         )
         codec = ActionCodec(policy.action_tokenizer, policy.config.chunk_size, dim, normalizer)
         files = fast_blob(Path(fast_dir))
+        check_fast_blob(files, codec)
         digest = hashlib.sha256(b"".join(files[k] for k in sorted(files)) + json.dumps(
             {k: v.tolist() for k, v in act.items()}, sort_keys=True).encode()).hexdigest()[:10]
         version = s.spec_version or f"{s.backend}-{digest}"
