@@ -67,14 +67,16 @@ class DemoResult:
         return int(sum(len(t.ids) for t in self.traces))
 
 
-def policy_environment() -> tuple[dict[str, str], str]:
-    """Policy settings for the demo and a line saying which model it is."""
+def policy_environment() -> tuple[dict[str, str], str, int | None]:
+    """Policy settings for the demo, a line saying which model it is, and its image side (px)."""
     checkpoint = EMBEDDED_CHECKPOINT / "checkpoint"
     if (checkpoint / "config.json").is_file():
-        return {"TOKENSTEER_BACKEND": "checkpoint", "TOKENSTEER_CHECKPOINT": str(checkpoint)}, f"embedded policy {checkpoint}"
+        side = int(json.loads((checkpoint / "config.json").read_text())["image_resolution"][0])
+        env = {"TOKENSTEER_BACKEND": "checkpoint", "TOKENSTEER_CHECKPOINT": str(checkpoint)}
+        return env, f"embedded policy {checkpoint} (trained in this sim; see docs/embedded-policy.md)", side
     return ({"TOKENSTEER_BACKEND": "tiny"},
             "NOT BUILT YET: no trained embedded policy is shipped; the policy service runs a RANDOMLY "
-            "initialised tiny pi0-FAST, so apart from the steered tokens its motion is meaningless")
+            "initialised tiny pi0-FAST, so apart from the steered tokens its motion is meaningless", None)
 
 
 def demo_definitions(options: DemoOptions, policy_env: dict[str, str]) -> list[ServiceDefinition]:
@@ -216,7 +218,9 @@ def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dic
     if options.direction not in BLOCK_DIRECTIONS:
         raise ValueError(f"direction must be one of {BLOCK_DIRECTIONS}")
     options.out_dir.mkdir(parents=True, exist_ok=True)
-    policy_env, model_line = policy_environment()
+    policy_env, model_line, side = policy_environment()
+    if side is not None:
+        options = replace(options, image_size=side)  # render what the policy was trained on
     report(f"policy: {model_line}")
     launcher = Launcher(demo_definitions(options, policy_env), namespace=f"demo-{int(time.time())}", startup_timeout_s=120, report=report)
     try:

@@ -87,3 +87,17 @@ def test_spec_is_announced_at_start_and_on_change(engine, tiny_ckpt):
             assert codec.decode(reply.ok.payload.to_bytes(), PolicySpec).spec_version == "spec-b"
             assert svc._steering is None
             sub.undeclare()
+
+
+def test_valid_chunks_are_clipped_to_the_action_box_like_the_droid_runtime(engine):
+    svc = PolicyService(settings(), engine)
+    overshoot = np.linspace(-1.3, 1.3, 80).reshape(10, 8)
+    assert np.array_equal(svc._clip(overshoot), np.clip(overshoot, -1.0, 1.0))
+    assert svc.counters.snapshot()["chunks_clipped"] == 1
+    inside = np.full((10, 8), 0.5)
+    assert svc._clip(inside) is not None and np.array_equal(svc._clip(inside), inside)
+    assert svc.counters.snapshot()["chunks_clipped"] == 1
+    unclipped = PolicyService(settings(action_clip=None), engine)
+    assert np.array_equal(unclipped._clip(overshoot), overshoot)
+    chunk = svc.on_infer(make_obs(0, episode_id="ep"))
+    assert not chunk.valid or np.all(np.abs(chunk.actions) <= 1.0)

@@ -141,14 +141,24 @@ class PolicyService(Service):
                                 reason=f"decode failed: {type(exc).__name__}"[:512], spec_version=self.engine.spec_version)
         r, c = inf.result, inf.chunk
         self.count("chunks_valid" if c.valid else "chunks_invalid")
+        actions = self._clip(c.actions) if c.valid else None
         steered = r.window_width > 0
         self._traces.append((obs, r, c, self.engine.spec_version))
         return self.message(
             ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=c.valid, reason=c.reason,
-            actions=c.actions if c.valid else None, steered=steered, window_start=r.window_start,
+            actions=actions, steered=steered, window_start=r.window_start,
             window_width=r.window_width, direction=tok.direction if (tok is not None and steered) else None,
             spec_version=self.engine.spec_version, decode_ms=r.total_ms,
         )
+
+    def _clip(self, actions: np.ndarray) -> np.ndarray:
+        limit = self.settings.action_clip
+        if limit is None:
+            return actions
+        clipped = np.clip(actions, -limit, limit)
+        if not np.array_equal(clipped, actions):
+            self.count("chunks_clipped")
+        return clipped
 
     def _trace(self, obs: Observation, r, c, version: str) -> DecodeTrace:
         n = min(len(r.fast_ids), MAX_TOKENS)

@@ -41,6 +41,10 @@ class PolicySettings(ServiceSettings):
     seed: int | None = None
     max_len: int = Field(default=MAX_TOKENS, ge=2, le=MAX_TOKENS)
     """Most tokens in an action span (end marker included)."""
+    action_clip: float | None = Field(default=1.0, gt=0.0)
+    """Valid chunks are clipped to [-action_clip, action_clip] before they are sent, as the DROID
+    runtime clips the policy's actions (FAST quantisation overshoots ±1 slightly); None: send as
+    decoded (the sim then refuses any out-of-range chunk and holds)."""
     steering_enabled: bool = True
     window_start: int = Field(default=0, ge=0, le=MAX_TOKENS)
     window_width: int = Field(default=2, ge=0, le=MAX_TOKENS)
