@@ -45,7 +45,7 @@ class IntentSettings(ServiceSettings):
     """Kalman filter and gate (`TOKENSTEER_FILTER__DWELL_S=0.2`, ...)."""
     output: OutputSettings = Field(default_factory=OutputSettings)
     """Publishing rates (`TOKENSTEER_OUTPUT__RATE_HZ=20`, ...)."""
-    poll_hz: float = Field(default=50.0, gt=0.0, le=2000.0)
+    poll_hz: float = Field(default=200.0, gt=0.0, le=2000.0)
     """Rate of the filter's clock (release timeouts, the steady re-send rate); samples themselves are
     handled as soon as a plugin queues them."""
     queue_size: int = Field(default=1024, ge=1, le=1_000_000)
