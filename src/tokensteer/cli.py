@@ -131,13 +131,14 @@ def collect(
     image_size: Annotated[int, typer.Option(help="Square resolution of both cameras.")] = 64,
     workers: Annotated[int, typer.Option(help="Parallel sim processes.")] = 1,
     minutes: Annotated[Optional[float], typer.Option(help="Stop cleanly after this many minutes.")] = None,
+    seed_base: Annotated[int, typer.Option(help="First demonstration seed (use a new base for an extra dataset).")] = 1_000_000,
 ) -> None:
     """Record scripted-expert demonstrations (perturbed, relabelled) as a LeRobotDataset."""
     from .embedded.collect import CollectConfig, collect as run_collect
 
     counts = {"block_bowl": block_bowl, "language_blocks": language_blocks, "scattered_blocks": scattered_blocks}
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
-                        workers=workers, time_budget_s=None if minutes is None else minutes * 60)
+                        workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base)
     typer.echo(json.dumps(run_collect(cfg, report=typer.echo), indent=2))
 
 
@@ -159,6 +160,8 @@ def train(
     shift: Annotated[int, typer.Option(help="Random image shift augmentation (pixels).")] = 3,
     threads: Annotated[int, typer.Option(help="torch CPU threads.")] = 1,
     minutes: Annotated[Optional[float], typer.Option(help="Stop (everything saved, resumable) after this many minutes.")] = None,
+    init_from: Annotated[Optional[Path], typer.Option(help="Warm start from a trained policy directory (its weights, tokenizers, stats).")] = None,
+    warmup: Annotated[int, typer.Option(help="Learning-rate warm-up steps.")] = 300,
 ) -> None:
     """Fit the FAST tokenizer and train the tiny pi0-FAST on the demonstrations (resumable)."""
     from .embedded.train import TrainConfig, train as run_train
@@ -166,7 +169,7 @@ def train(
     cfg = TrainConfig(data=data, out=out, seed=seed, steps=steps, batch_size=batch_size, lr=lr, eval_every=eval_every,
                       patience=patience, fast_vocab=fast_vocab, width=width, depth=depth, mlp_dim=mlp_dim,
                       patch_size=patch_size, shift=shift, threads=threads,
-                      time_budget_s=None if minutes is None else minutes * 60)
+                      time_budget_s=None if minutes is None else minutes * 60, init_from=init_from, warmup=warmup)
     typer.echo(json.dumps(run_train(cfg, report=typer.echo), indent=2))
 
 

@@ -63,6 +63,9 @@ class TrainConfig:
     shift: int = 3
     """Random image translation (pixels) for augmentation; 0 turns it off."""
     threads: int = 1
+    init_from: Path | None = None
+    """Warm start: a trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/) whose
+    weights, tokenizers and statistics are reused (new data is tokenised with the same FAST vocabulary)."""
     time_budget_s: float | None = None
     """Stop (saving everything) after this much wall time in this invocation."""
 
@@ -267,7 +270,15 @@ def train(cfg: TrainConfig, report=print) -> dict:
 
     demos = load_demos(cfg.data)
     chunks = demos.chunks(HORIZON)
-    if resume:
+    if not resume and cfg.init_from is not None:
+        from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR
+
+        init = Path(cfg.init_from)
+        for d in (TEXT_TOKENIZER_DIR, FAST_TOKENIZER_DIR):
+            shutil.rmtree(out / d, ignore_errors=True)
+            shutil.copytree(init / d, out / d)
+        shutil.copy(init / "checkpoint" / STATS_FILE, out / "stats.json")
+    if resume or cfg.init_from is not None:
         stats = json.loads((out / "stats.json").read_text())
     else:
         stats = {"action": quantile_stats(demos.action), "observation.state": quantile_stats(demos.state)}
@@ -275,13 +286,19 @@ def train(cfg: TrainConfig, report=print) -> dict:
     norm = Normalizer("quantile", NormStats(q01=np.array(stats["action"]["q01"]), q99=np.array(stats["action"]["q99"])), ACTION_DIM)
     norm_chunks = norm.normalize(chunks)
     image_size = demos.exterior.shape[1]
-    if resume:
+    if resume or cfg.init_from is not None:
         from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, TEXT_TOKENIZER_DIR
         from tokensteer_proto.fast import FastTokenizer
 
         fast = FastTokenizer.load(out / FAST_TOKENIZER_DIR)
         arch = cfg.arch(image_size)
         policy = _policy(arch, out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, cfg.seed)
+        if not resume:
+            from tokensteer_policy.lerobot_backend import load_policy
+
+            init_policy = load_policy(Path(cfg.init_from) / "checkpoint", out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, device="cpu")
+            policy.load_state_dict(init_policy.state_dict(), strict=True)
+            report(f"[train] warm start from {cfg.init_from}")
     else:
         policy, arch, fast = build_policy_files(cfg, out, norm_chunks, stats, image_size)
     st = stats["observation.state"]
