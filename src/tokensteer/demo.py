@@ -28,9 +28,6 @@ from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent,
 from .definitions import ServiceDefinition, load_definitions
 from .launcher import Launcher, client_settings
 
-EMBEDDED_CHECKPOINT = Path(__file__).resolve().parents[2] / "services/policy/src/tokensteer_policy/embedded"
-"""Where the project's own trained policy lives once it is committed (see docs/embedded-policy.md)."""
-
 BLOCK_DIRECTIONS = ("left", "right", "forward", "back")
 
 
@@ -69,11 +66,13 @@ class DemoResult:
 
 def policy_environment() -> tuple[dict[str, str], str, int | None]:
     """Policy settings for the demo, a line saying which model it is, and its image side (px)."""
-    checkpoint = EMBEDDED_CHECKPOINT / "checkpoint"
-    if (checkpoint / "config.json").is_file():
-        side = int(json.loads((checkpoint / "config.json").read_text())["image_resolution"][0])
-        env = {"TOKENSTEER_BACKEND": "checkpoint", "TOKENSTEER_CHECKPOINT": str(checkpoint)}
-        return env, f"embedded policy {checkpoint} (trained in this sim; see docs/embedded-policy.md)", side
+    from tokensteer_policy.settings import EMBEDDED_DIR
+
+    config = EMBEDDED_DIR / "checkpoint" / "config.json"
+    if config.is_file():
+        side = int(json.loads(config.read_text())["image_resolution"][0])
+        return ({"TOKENSTEER_BACKEND": "embedded"},
+                f"embedded policy {EMBEDDED_DIR} (trained in this sim; see docs/embedded-policy.md)", side)
     return ({"TOKENSTEER_BACKEND": "tiny"},
             "NOT BUILT YET: no trained embedded policy is shipped; the policy service runs a RANDOMLY "
             "initialised tiny pi0-FAST, so apart from the steered tokens its motion is meaningless", None)

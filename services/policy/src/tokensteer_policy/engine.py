@@ -21,7 +21,7 @@ from .codec import ActionCodec, Decoded
 from .decoder import DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
-from .settings import PolicySettings
+from .settings import EMBEDDED_DIR, PolicySettings
 from .tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR, build_tiny_checkpoint, read_arch
 
 log = logging.getLogger(__name__)
@@ -126,7 +126,7 @@ class PolicyEngine:
             ckpt_dir = root / "checkpoint"
             text_dir, fast_dir = root / TEXT_TOKENIZER_DIR, root / FAST_TOKENIZER_DIR
         else:
-            ckpt_dir = Path(s.checkpoint)
+            ckpt_dir = EMBEDDED_DIR / "checkpoint" if s.backend == "embedded" else Path(s.checkpoint)
             text_dir = s.text_tokenizer or ckpt_dir.parent / TEXT_TOKENIZER_DIR
             fast_dir = s.fast_tokenizer or ckpt_dir.parent / FAST_TOKENIZER_DIR
         policy = load_policy(ckpt_dir, text_dir, fast_dir, device=s.device, dtype=s.dtype)

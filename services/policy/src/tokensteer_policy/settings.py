@@ -11,11 +11,16 @@ from tokensteer_proto.messages import MAX_TOKENS
 from tokensteer_proto.settings import ServiceSettings
 
 
+EMBEDDED_DIR = Path(__file__).resolve().parent / "embedded"
+"""The shipped policy: `checkpoint/`, `text_tokenizer/`, `fast_tokenizer/` (docs/embedded-policy.md)."""
+
+
 class PolicySettings(ServiceSettings):
     """Which model to serve, on what device, and how to decode."""
 
-    backend: Literal["tiny", "checkpoint"] = "tiny"
-    """`tiny`: a randomly initialised tiny π0-FAST built locally (tests, demos); `checkpoint`: a
+    backend: Literal["embedded", "tiny", "checkpoint"] = "embedded"
+    """`embedded`: the small π0-FAST this project trained in its sim and ships (`EMBEDDED_DIR`);
+    `tiny`: a randomly initialised tiny π0-FAST built locally (tests); `checkpoint`: a
     LeRobot-format π0-FAST directory (`checkpoint`, `text_tokenizer`, `fast_tokenizer`)."""
     checkpoint: Path | None = None
     """LeRobot checkpoint directory holding config.json + model.safetensors (+ stats)."""
