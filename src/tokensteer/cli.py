@@ -208,6 +208,7 @@ def eval_(
 def demo(
     direction: Annotated[str, typer.Option(help="Block to steer toward: left, right, forward or back.")] = "left",
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
+    magnitude: Annotated[float, typer.Option(help="Steering speed (m/s); the paper's experiment used 1.0.")] = 1.0,
     window_width: Annotated[int, typer.Option(help="Injection window w (tokens).")] = 2,
     window_start: Annotated[int, typer.Option(help="Injection start b (action-token index).")] = 0,
     max_steps: Annotated[int, typer.Option(help="Episode timeout in 15 Hz steps.")] = 300,
@@ -217,7 +218,7 @@ def demo(
     """Bring every service up, run one steered block_bowl episode, and report what happened."""
     from .demo import DemoOptions, run_demo
 
-    options = DemoOptions(direction=direction, seed=seed, window_width=window_width, window_start=window_start,
+    options = DemoOptions(direction=direction, seed=seed, magnitude=magnitude, window_width=window_width, window_start=window_start,
                           max_steps=max_steps, out_dir=out, real_time=not fast)
     summary = run_demo(options, report=lambda line: typer.echo(f"[demo] {line}"))
     typer.echo(json.dumps(summary, indent=2))
