@@ -18,23 +18,11 @@ from typing import Any
 import numpy as np
 
 from tokensteer_proto.errors import SpecMismatchError
+from tokensteer_proto.fast import byte_decoder
 from tokensteer_proto.fast_processor import dequantise, from_text
 from tokensteer_proto.normalize import Normalizer
 
 from .grammar import FastGrammar
-
-
-def _byte_decoder() -> dict[str, int]:
-    """Inverse of the GPT-2 byte -> printable character table used by ByteLevel BPE."""
-    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
-    cs = bs[:]
-    n = 0
-    for b in range(256):
-        if b not in bs:
-            bs.append(b)
-            cs.append(256 + n)
-            n += 1
-    return {chr(c): b for b, c in zip(bs, cs)}
 
 
 def token_bytes(bpe: Any, size: int) -> list[bytes]:
@@ -51,7 +39,7 @@ def token_bytes(bpe: Any, size: int) -> list[bytes]:
     special = set(getattr(bpe, "all_special_ids", []) or [])
     out: list[bytes] = []
     if kind == "ByteLevel":
-        table = _byte_decoder()
+        table = byte_decoder()
         for i, tok in enumerate(raw):
             if tok is None or i in special or any(ch not in table for ch in tok):
                 out.append(b"")
