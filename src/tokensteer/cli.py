@@ -13,6 +13,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from tokensteer_proto.runtime import on_stop_signals
+
 from .definitions import load_definitions, with_keyboard
 from .launcher import Launcher, LaunchError, RunState, state_dir
 from .status import collect_status, format_status
@@ -56,8 +58,7 @@ def up(
         typer.echo(f"a deployment is already up (state in {_state_file()}); run `tokensteer down` first", err=True)
         raise typer.Exit(2)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signals(stop.set)
     report = lambda line: typer.echo(f"[tokensteer] {line}")  # noqa: E731
     launcher = Launcher(definitions, namespace=namespace or f"ts-{uuid.uuid4().hex[:8]}",
                         router_listen=f"tcp/127.0.0.1:{port}", startup_timeout_s=timeout, report=report,

@@ -7,12 +7,12 @@ needs. The first line on stdout is `{"listen": [...]}` with the locators actuall
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import threading
 
 import zenoh
 
+from tokensteer_proto.runtime import on_stop_signals
 from tokensteer_proto.settings import ZenohSettings
 
 
@@ -20,8 +20,7 @@ def run_router(listen: list[str], lease_ms: int = 10_000) -> int:
     """Route until SIGTERM/SIGINT. Multicast scouting stays off."""
     settings = ZenohSettings(mode="router", listen=listen, lease_ms=lease_ms)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    on_stop_signals(stop.set)
     with zenoh.open(settings.to_config()) as session:
         locators: list[str] = []
         for reply in session.get(f"@/{session.zid()}/router", timeout=2.0):

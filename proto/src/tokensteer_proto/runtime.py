@@ -29,6 +29,17 @@ FIFO_DEPTH = 256
 """Most queued events or queries per key; beyond that the oldest are dropped and counted."""
 
 
+def on_stop_signals(stop: Callable[[], None]) -> None:
+    """Call `stop` on SIGTERM or SIGINT (main thread only).
+
+    `stop` runs on a new thread, never inside the handler: a handler interrupts the main thread
+    wherever it is, possibly while it holds the lock of the very Event that `stop` sets
+    (`Event.clear()`, `Event.wait()`), and setting it there would deadlock the process for good.
+    """
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: threading.Thread(target=stop, name="stop-signal", daemon=True).start())
+
+
 class QueryError(TokensteerError):
     """A query got no usable answer: an error reply, a timeout, or nobody serving the key."""
 
@@ -206,8 +217,7 @@ class Service:
     def run(self) -> int:
         """Run in the foreground until SIGTERM/SIGINT or `close()`. Returns the exit code."""
         if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, lambda *_: self.stop())
+            on_stop_signals(self.stop)
         try:
             self.open()
             self._loop()
