@@ -28,9 +28,6 @@ from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent,
 from .definitions import ServiceDefinition, load_definitions
 from .launcher import Launcher, client_settings
 
-BLOCK_DIRECTIONS = ("left", "right", "forward", "back")
-
-
 @dataclass
 class DemoOptions:
     direction: str = "left"
@@ -172,11 +169,12 @@ def save_plot(result: DemoResult, options: DemoOptions, path: Path) -> None:
 
     xy = np.array([s.ee_position[:2] for s in result.states]) if result.states else np.zeros((0, 2))
     fig, ax = plt.subplots(figsize=(5, 5))
-    bowl = np.array([0.49, 0.0])  # nominal block_bowl layout (the task jitters it by ±2 cm)
-    offsets = {"forward": (0.15, 0.0), "back": (-0.15, 0.0), "left": (0.0, 0.15), "right": (0.0, -0.15)}
-    ax.add_patch(plt.Circle(bowl[::-1] * [-1, 1], 0.06, fill=False, color="navy", label="bowl (nominal)"))
-    for name, (dx, dy) in offsets.items():
-        p = bowl + [dx, dy]
+    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, BOWL_RADIUS, DIRECTIONS, RING
+
+    bowl = BOWL_CENTRE  # nominal block_bowl layout (the task jitters it by ±2 cm)
+    ax.add_patch(plt.Circle(bowl[::-1] * [-1, 1], BOWL_RADIUS, fill=False, color="navy", label="bowl (nominal)"))
+    for name, (dx, dy) in DIRECTIONS.items():
+        p = bowl + RING * np.array([dx, dy])
         ax.scatter(-p[1], p[0], marker="s", s=120, color="tab:orange" if name == options.direction else "grey")
         ax.annotate(name, (-p[1], p[0]), textcoords="offset points", xytext=(6, 6))
     if len(xy):
@@ -214,8 +212,10 @@ def save_video(recorded: Path, path: Path) -> int:
 
 def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dict:
     """Bring the services up, run one steered episode, save the report; returns the summary."""
-    if options.direction not in BLOCK_DIRECTIONS:
-        raise ValueError(f"direction must be one of {BLOCK_DIRECTIONS}")
+    from tokensteer_sim.tasks.blocks import DIRECTIONS
+
+    if options.direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {tuple(DIRECTIONS)}")
     options.out_dir.mkdir(parents=True, exist_ok=True)
     policy_env, model_line, side = policy_environment()
     if side is not None:

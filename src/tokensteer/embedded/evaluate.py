@@ -22,7 +22,6 @@ import numpy as np
 
 from .collect import state_vector
 
-DIRECTIONS = ("forward", "back", "left", "right")
 
 
 @dataclass(frozen=True)
@@ -206,6 +205,8 @@ def jobs(cfg: EvalConfig) -> list[tuple]:
             out += [(cfg, task, s, None, None) for s in range(cfg.seeds)]
     if cfg.steer_seeds:
         # steered seeds are offset so they do not reuse the autonomous ones
+        from tokensteer_sim.tasks.blocks import DIRECTIONS
+
         out += [(cfg, "block_bowl", 10_000 + s, None, d) for d in DIRECTIONS for s in range(cfg.steer_seeds)]
     return out
 

@@ -222,6 +222,22 @@ def _add_gripper(spec: mujoco.MjSpec, flange: mujoco.MjsBody) -> None:
     cam.fovy = 75.0
 
 
+def _checker_material(spec: mujoco.MjSpec, material: str, texture: str, rgb1: list[float], rgb2: list[float],
+                      repeat: int):
+    """A 256-px checker texture `texture` and the material `material` that tiles it `repeat` times."""
+    tex = spec.add_texture()
+    tex.name = texture
+    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
+    tex.builtin = mujoco.mjtBuiltin.mjBUILTIN_CHECKER
+    tex.rgb1, tex.rgb2 = rgb1, rgb2
+    tex.width = tex.height = 256
+    mat = spec.add_material()
+    mat.name = material
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = texture
+    mat.texrepeat = [repeat, repeat]
+    return mat
+
+
 def _add_world(spec: mujoco.MjSpec, shadows: bool) -> None:
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
@@ -229,29 +245,8 @@ def _add_world(spec: mujoco.MjSpec, shadows: bool) -> None:
     spec.visual.quality.offsamples = 0
     spec.visual.quality.shadowsize = 2048 if shadows else 0
     spec.visual.map.znear = 0.01
-    tex = spec.add_texture()
-    tex.name = "wood"
-    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
-    tex.builtin = mujoco.mjtBuiltin.mjBUILTIN_CHECKER
-    tex.rgb1 = [0.62, 0.5, 0.38]
-    tex.rgb2 = [0.58, 0.46, 0.35]
-    tex.width = tex.height = 256
-    mat = spec.add_material()
-    mat.name = "table"
-    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "wood"
-    mat.texrepeat = [6, 6]
-    mat.specular = 0.1
-    floor_tex = spec.add_texture()
-    floor_tex.name = "floor"
-    floor_tex.type = mujoco.mjtTexture.mjTEXTURE_2D
-    floor_tex.builtin = mujoco.mjtBuiltin.mjBUILTIN_CHECKER
-    floor_tex.rgb1 = [0.3, 0.32, 0.35]
-    floor_tex.rgb2 = [0.25, 0.27, 0.3]
-    floor_tex.width = floor_tex.height = 256
-    fmat = spec.add_material()
-    fmat.name = "floor"
-    fmat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor"
-    fmat.texrepeat = [8, 8]
+    _checker_material(spec, "table", "wood", [0.62, 0.5, 0.38], [0.58, 0.46, 0.35], repeat=6).specular = 0.1
+    _checker_material(spec, "floor", "floor", [0.3, 0.32, 0.35], [0.25, 0.27, 0.3], repeat=8)
     world = spec.worldbody
     floor = world.add_geom()
     floor.name = "floor"
