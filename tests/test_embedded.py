@@ -69,3 +69,29 @@ def test_collect_train_eval_end_to_end(tmp_path):
     assert res["step"] == 4 and (out / "best" / "checkpoint" / "model.safetensors").is_file() and (out / "loss.png").is_file()
     ev = evaluate(EvalConfig(checkpoint=out / "best", seeds=1, steer_seeds=1, tasks=("block_bowl",), max_steps=3, image_size=32))
     assert ev["results"]["latency"]["decodes"] >= 5
+
+
+def test_approach_push_moves_the_tool_toward_the_experts_block():
+    """Real physics: the push is a level tool velocity at the drawn speed toward the block the expert will pick."""
+    from tokensteer.embedded.collect import CollectConfig, _approach_push, _chosen_block
+    from tokensteer_sim.env import SimEnv
+
+    cfg = CollectConfig(root="unused", push_prob=1.0, push_speed=(0.3, 0.3), push_s=(0.6, 0.6))
+    with SimEnv("block_bowl", render=False) as env:
+        env.reset(5)
+        block = _chosen_block(env)
+        assert block in env.task.blocks
+        push = _approach_push(env, block, np.random.default_rng(0), cfg)
+        assert push.steps == 9
+        start = env.physics.tool_pos
+        to_block = env.physics.data.body(block).xpos[:2] - start[:2]
+        for step in range(push.steps):
+            env.step(np.r_[push(step), 0.0])
+        moved = env.physics.tool_pos - start
+    cos = moved[:2] @ to_block / (np.linalg.norm(moved[:2]) * np.linalg.norm(to_block))
+    assert cos > 0.95 and abs(moved[2]) < 0.02
+    assert 0.5 * 0.3 * 0.6 < np.linalg.norm(moved[:2]) < 1.1 * 0.3 * 0.6
+    # no push: outside the bowl tasks, or when the draw says so
+    assert _approach_push(env, block, np.random.default_rng(0), CollectConfig(root="unused")) is None
+    with pytest.raises(ValueError):
+        CollectConfig(root="unused", push_speed=(0.5, 0.1))

@@ -133,13 +133,15 @@ def collect(
     workers: Annotated[int, typer.Option(help="Parallel sim processes.")] = 1,
     minutes: Annotated[Optional[float], typer.Option(help="Stop cleanly after this many minutes.")] = None,
     seed_base: Annotated[int, typer.Option(help="First demonstration seed (use a new base for an extra dataset).")] = 1_000_000,
+    push_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that start with an approach push toward the expert's block.")] = 0.0,
 ) -> None:
     """Record scripted-expert demonstrations (perturbed, relabelled) as a LeRobotDataset."""
     from .embedded.collect import CollectConfig, collect as run_collect
 
     counts = {"block_bowl": block_bowl, "language_blocks": language_blocks, "scattered_blocks": scattered_blocks}
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
-                        workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base)
+                        workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
+                        push_prob=push_prob)
     typer.echo(json.dumps(run_collect(cfg, report=typer.echo), indent=2))
 
 
@@ -176,7 +178,7 @@ def train(
 
 @app.command("eval")
 def eval_(
-    checkpoint: Annotated[Path, typer.Option(help="Trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/).")] = Path("services/policy/src/tokensteer_policy/embedded"),
+    checkpoint: Annotated[Optional[Path], typer.Option(help="Trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/); default: the embedded policy.")] = None,
     seeds: Annotated[int, typer.Option(help="Held-out seeds per task (language_blocks: split over its instructions).")] = 40,
     steer_seeds: Annotated[int, typer.Option(help="Steered block_bowl seeds per direction (0: none).")] = 20,
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks for autonomous runs.")] = "block_bowl,language_blocks,scattered_blocks",
@@ -187,6 +189,8 @@ def eval_(
     sample: Annotated[bool, typer.Option(help="Sample free tokens (else greedy).")] = False,
     temperature: Annotated[float, typer.Option(help="Sampling temperature.")] = 1.0,
     top_p: Annotated[float, typer.Option(help="Sampling top-p.")] = 1.0,
+    sample_first: Annotated[Optional[int], typer.Option(help="With --sample: sample only each chunk's first N action tokens.")] = None,
+    sample_chunks: Annotated[Optional[int], typer.Option(help="With --sample: sample only the episode's first N chunks.")] = None,
     w: Annotated[int, typer.Option(help="Steering window width (tokens).")] = 2,
     b: Annotated[int, typer.Option(help="Steering window start (tokens).")] = 0,
     magnitude: Annotated[float, typer.Option(help="Steering speed (m/s).")] = 1.0,
@@ -197,11 +201,13 @@ def eval_(
     """Run the embedded policy closed-loop in the sim: success, failure modes, picks, SIR, latency."""
     from .embedded.evaluate import EvalConfig, evaluate
 
-    cfg = EvalConfig(checkpoint=checkpoint, seeds=seeds, steer_seeds=steer_seeds,
+    from tokensteer_policy.settings import EMBEDDED_DIR
+
+    cfg = EvalConfig(checkpoint=checkpoint or EMBEDDED_DIR, seeds=seeds, steer_seeds=steer_seeds,
                      tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), language_seeds=language_seeds,
                      execute=execute, max_steps=max_steps, grammar=grammar, sampling="sample" if sample else "greedy",
-                     temperature=temperature, top_p=top_p, w=w, b=b, magnitude=magnitude, steer_s=steer_s,
-                     workers=workers, out=out)
+                     temperature=temperature, top_p=top_p, sample_first=sample_first, sample_chunks=sample_chunks,
+                     w=w, b=b, magnitude=magnitude, steer_s=steer_s, workers=workers, out=out)
     typer.echo(json.dumps(evaluate(cfg, report=typer.echo)["results"], indent=2))
 
 

@@ -99,6 +99,25 @@ def test_sampling_is_seeded():
     assert a.text_ids != c.text_ids
 
 
+@pytest.mark.parametrize("constrained", [False, True])
+def test_sampling_only_the_first_tokens_is_greedy_after(constrained):
+    g = FastGrammar.from_counts(np.ones(FAST, dtype=int), 12) if constrained else None
+    kw = dict(max_len=30, constraint=g, force_prefix=True)
+    greedy = decode(FakeModel(end_bias=-50.0), "o", **kw)
+    k = 3
+    sampled = [decode(FakeModel(end_bias=-50.0), "o", sampling=Sampling("sample", 2.0, seed=s, first=k), **kw) for s in range(8)]
+    assert any(r.text_ids[:k] != greedy.text_ids[:k] for r in sampled)  # the first k really are sampled
+    for r in sampled:
+        # the rest is what greedy decoding gives once those k tokens are fixed (forced as a window)
+        if all(f >= 0 for f in r.fast_ids[:k]):
+            rest = decode(FakeModel(end_bias=-50.0), "o", r.fast_ids[:k].tolist(), b=0, w=k, **kw)
+            assert rest.text_ids == r.text_ids
+    # first=0 samples nothing: exactly the greedy decode
+    assert decode(FakeModel(end_bias=-50.0), "o", sampling=Sampling("sample", seed=1, first=0), **kw).text_ids == greedy.text_ids
+    with pytest.raises(ValueError):
+        Sampling("sample", first=-1)
+
+
 @pytest.mark.parametrize("b,w", [(0, 0), (0, 2), (1, 2), (2, 3), (4, 1)])
 @pytest.mark.parametrize("seed", range(6))
 def test_constraint_gives_exact_coefficient_count(b, w, seed):

@@ -4,6 +4,12 @@ Perturbations that teach recovery (DART-style): the executed action is the exper
 temporally correlated noise on the joint velocities, while the *label* written to the dataset is
 the expert's clean action at the perturbed state; the arm starts from a jittered home pose; the
 light intensities are jittered per episode. Only successful episodes are kept.
+
+The *approach push* is the perturbation that makes a policy steerable: for a random fraction of a
+second at the start, the executed motion is a horizontal Cartesian velocity toward the expert's
+chosen block (what a user's 1 s steering produces, overshoot included), while the labels stay the
+expert's. States displaced toward a block are then always labelled with that block, so a policy
+trained on them continues toward whichever block it was pushed at instead of its own mode.
 """
 
 from __future__ import annotations
@@ -44,6 +50,12 @@ class CollectConfig:
     """Uniform +- jitter of the start joint positions around home (rad)."""
     light_jitter: float = 0.25
     """Uniform +- relative jitter of every light's diffuse intensity."""
+    push_prob: float = 0.0
+    """Fraction of block-task episodes that start with an approach push (see the module doc)."""
+    push_speed: tuple[float, float] = (0.15, 0.45)
+    """Uniform range of the push's tool speed (m/s)."""
+    push_s: tuple[float, float] = (0.2, 1.1)
+    """Uniform range of the push's duration (s)."""
     max_steps: int = 400
     workers: int = 1
     time_budget_s: float | None = None
@@ -61,6 +73,11 @@ class CollectConfig:
             raise ValueError("image_size must be within 8..256")
         if any(n < 0 for n in self.noise) or not 0 <= self.noise_corr < 1:
             raise ValueError("noise scales must be >= 0 and noise_corr in [0, 1)")
+        if not 0 <= self.push_prob <= 1:
+            raise ValueError("push_prob must be within [0, 1]")
+        for lo, hi in (self.push_speed, self.push_s):
+            if not 0 <= lo <= hi:
+                raise ValueError("push ranges must be (low, high) with 0 <= low <= high")
 
 
 @dataclass
@@ -108,17 +125,19 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     mujoco.mj_forward(env.model, env.physics.data)
     env.task.ee_path = [env.physics.tool_pos]
     sigma = float(rng.choice(cfg.noise))
-    expert = env.expert()
+    block = _chosen_block(env)
+    expert = env.expert(block=block) if block else env.expert()
+    push = _approach_push(env, block, np.random.default_rng([seed, 11]), cfg)
     frame = env.frame()
     ext, wri, st, act, exe = [], [], [], [], []
     noise = np.zeros(7)
     k = np.sqrt(1 - cfg.noise_corr**2)
     ok = False
-    for _ in range(cfg.max_steps):
+    for step in range(cfg.max_steps):
         a = np.asarray(expert.act(env.physics), dtype=np.float64)
         noise = cfg.noise_corr * noise + k * sigma * rng.standard_normal(7)
         executed = a.copy()
-        executed[:7] = np.clip(a[:7] + noise, -0.99, 0.99)
+        executed[:7] = np.clip((push(step) if push and step < push.steps else a[:7]) + noise, -0.99, 0.99)
         ext.append(frame.exterior)
         wri.append(frame.wrist)
         st.append(state_vector(frame))
@@ -133,8 +152,51 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     if not ok:
         return None
     info = {k: v for k, v in env.info().items()}
-    info.update(noise=sigma, steps=len(act))
+    info.update(noise=sigma, steps=len(act), push=push.describe() if push else None)
     return Episode(task, seed, env.instruction, np.stack(ext), np.stack(wri), np.stack(st), np.stack(act), np.stack(exe), info)
+
+
+def _chosen_block(env) -> str | None:
+    """The block the expert will pick, known before it starts (so the push can aim at it).
+
+    block_bowl's random block is drawn from the env's rng exactly as the task's expert draws it,
+    so datasets recorded before the push existed are reproduced seed for seed.
+    """
+    task = env.task
+    if getattr(task, "has_bowl", False) and hasattr(task, "block_in"):
+        return sorted(task.blocks)[int(env.rng.integers(len(task.blocks)))]
+    return getattr(task, "target", None) if getattr(task, "has_bowl", False) else None
+
+
+@dataclass
+class _Push:
+    """A horizontal tool velocity toward a block for the first `steps` steps, orientation held."""
+
+    env: object
+    direction: np.ndarray
+    speed: float
+    steps: int
+    rotation: np.ndarray
+
+    def __call__(self, step: int) -> np.ndarray:
+        from tokensteer_sim.experts import CartesianController
+
+        physics = self.env.physics
+        goal = physics.tool_pos + 10.0 * np.array([*self.direction, 0.0])  # far away: the speed cap sets v
+        return CartesianController().joint_velocity(physics, goal, self.rotation, self.speed)
+
+    def describe(self) -> dict:
+        return {"direction": [round(float(x), 3) for x in self.direction], "speed": round(self.speed, 3), "steps": self.steps}
+
+
+def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> _Push | None:
+    if block is None or rng.random() >= cfg.push_prob:
+        return None
+    to_block = env.physics.data.body(block).xpos[:2] - env.physics.tool_pos[:2]
+    direction = to_block / max(np.linalg.norm(to_block), 1e-9)
+    speed = float(rng.uniform(*cfg.push_speed))
+    steps = int(round(rng.uniform(*cfg.push_s) * FPS))
+    return _Push(env, direction, speed, steps, env.physics.tool_mat.copy())
 
 
 def features(size: int) -> dict:

@@ -54,47 +54,49 @@ class Demos:
         return out
 
 
-def _png_column(table, key: str) -> np.ndarray:
+def _decode_png_column(table, key: str, out: np.ndarray) -> None:
+    """Decode one PNG image column straight into `out` (no intermediate stack: datasets of
+    hundreds of thousands of frames must fit in memory once, not twice)."""
     from PIL import Image
 
-    col = table.column(key).combine_chunks()
-    data = col.field("bytes").to_pylist()
-    return np.stack([np.asarray(Image.open(io.BytesIO(b)).convert("RGB")) for b in data])
+    col = table.column(key).combine_chunks().field("bytes")
+    for i in range(len(col)):
+        out[i] = np.asarray(Image.open(io.BytesIO(col[i].as_py())).convert("RGB"))
 
 
 def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos") -> Demos:
-    """Read a dataset written by `collect` through LeRobot's own reader; `root` may list several
-    dataset directories separated by commas (their episodes are concatenated)."""
-    roots = [r.strip() for r in str(root).split(",") if r.strip()]
-    if len(roots) > 1:
-        parts = [load_demos(r, repo_id) for r in roots]
-        offsets = np.cumsum([0] + [int(p.episode.max()) + 1 for p in parts[:-1]])
-        eps = []
-        for p, off in zip(parts, offsets):
-            eps += [{**e, "episode_index": int(e["episode_index"]) + int(off)} for e in p.episodes]
-        return Demos(
-            exterior=np.concatenate([p.exterior for p in parts]), wrist=np.concatenate([p.wrist for p in parts]),
-            state=np.concatenate([p.state for p in parts]), action=np.concatenate([p.action for p in parts]),
-            episode=np.concatenate([p.episode + off for p, off in zip(parts, offsets)]),
-            instruction=sum((p.instruction for p in parts), []), episodes=eps,
-        )
+    """Read datasets written by `collect` through LeRobot's own reader; `root` may list several
+    dataset directories separated by commas (their episodes are concatenated, renumbered)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset(repo_id, root=root)
-    table = ds.hf_dataset.data
-    tasks = {int(i): str(name) for name, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
-    task_index = table.column("task_index").to_numpy()
-    side = Path(root) / EPISODES_FILE
-    episodes = [json.loads(line) for line in side.read_text().splitlines() if line.strip()] if side.is_file() else []
-    return Demos(
-        exterior=_png_column(table, IMAGE_KEYS[0]),
-        wrist=_png_column(table, IMAGE_KEYS[1]),
-        state=np.asarray(table.column(STATE_KEY).to_pylist(), dtype=np.float32),
-        action=np.asarray(table.column(ACTION_KEY).to_pylist(), dtype=np.float32),
-        episode=table.column("episode_index").to_numpy(),
-        instruction=[tasks[int(i)] for i in task_index],
-        episodes=episodes,
-    )
+    roots = [Path(r.strip()) for r in str(root).split(",") if r.strip()]
+    datasets = [LeRobotDataset(repo_id, root=r) for r in roots]
+    tables = [ds.hf_dataset.data for ds in datasets]
+    n = sum(t.num_rows for t in tables)
+    size = datasets[0].meta.features[IMAGE_KEYS[0]]["shape"][0]
+    exterior = np.empty((n, size, size, 3), dtype=np.uint8)
+    wrist = np.empty_like(exterior)
+    state, action, episode, instruction, episodes = [], [], [], [], []
+    row, offset = 0, 0
+    for r, ds, table in zip(roots, datasets, tables):
+        rows = slice(row, row + table.num_rows)
+        _decode_png_column(table, IMAGE_KEYS[0], exterior[rows])
+        _decode_png_column(table, IMAGE_KEYS[1], wrist[rows])
+        state.append(np.asarray(table.column(STATE_KEY).to_pylist(), dtype=np.float32))
+        action.append(np.asarray(table.column(ACTION_KEY).to_pylist(), dtype=np.float32))
+        ep = table.column("episode_index").to_numpy()
+        episode.append(ep + offset)
+        tasks = {int(i): str(name) for name, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
+        instruction += [tasks[int(i)] for i in table.column("task_index").to_numpy()]
+        side = r / EPISODES_FILE
+        for line in side.read_text().splitlines() if side.is_file() else []:
+            if line.strip():
+                e = json.loads(line)
+                episodes.append({**e, "episode_index": int(e["episode_index"]) + offset})
+        row += table.num_rows
+        offset += int(ep.max()) + 1
+    return Demos(exterior=exterior, wrist=wrist, state=np.concatenate(state), action=np.concatenate(action),
+                 episode=np.concatenate(episode), instruction=instruction, episodes=episodes)
 
 
 def quantile_stats(x: np.ndarray) -> dict[str, list[float]]:

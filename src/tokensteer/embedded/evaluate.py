@@ -44,6 +44,10 @@ class EvalConfig:
     sampling: str = "greedy"
     temperature: float = 1.0
     top_p: float = 1.0
+    sample_first: int | None = None
+    """With sampling "sample": sample only a chunk's first this-many action tokens, greedy after."""
+    sample_chunks: int | None = None
+    """With sampling "sample": sample only the episode's first this-many chunks, greedy after."""
     w: int = 2
     b: int = 0
     magnitude: float = 1.0
@@ -114,7 +118,8 @@ class Runner:
         cfg = self.cfg
         env = self.env(task)
         frame = env.reset(seed, instruction)
-        sampling = Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed) if cfg.sampling == "sample" else Sampling()
+        sampling = (Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed, first=cfg.sample_first)
+                    if cfg.sampling == "sample" else Sampling())
         targets = _targets(env)
         rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in targets}
         reached = False
@@ -125,8 +130,10 @@ class Runner:
         while step < cfg.max_steps:
             steering = steer is not None and step / 15.0 < cfg.steer_s
             ids = self.steering_ids(steer, env) if steering else []
+            sampled = cfg.sample_chunks is None or chunks < cfg.sample_chunks
             r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
-                       w=cfg.w if steering else 0, sampling=sampling, max_len=120, constraint=self.grammar)
+                       w=cfg.w if steering else 0, sampling=sampling if sampled else Sampling(), max_len=120,
+                       constraint=self.grammar)
             chunks += 1
             decode_ms.append(r.total_ms)
             ok, why = r.well_formed

@@ -32,12 +32,27 @@ class Sampling:
     temperature: float = 1.0
     top_p: float = 1.0
     seed: int | None = None
+    first: int | None = None
+    """With mode "sample": sample only the first `first` action-span positions, greedy after
+    (None: every position). Sampling the chunk's first, lowest-frequency tokens picks a mode of a
+    multi-modal policy; greedy afterwards keeps the rest of the chunk its most likely completion."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("greedy", "sample"):
             raise ValueError(f"sampling mode must be greedy or sample, got {self.mode!r}")
         if not self.temperature > 0 or not 0 < self.top_p <= 1:
             raise ValueError("temperature must be > 0 and top_p in (0, 1]")
+        if self.first is not None and self.first < 0:
+            raise ValueError("first must be >= 0 (or None for every position)")
+
+    def at(self, position: int) -> "Sampling":
+        """The rule for action-span `position` (greedy past `first`)."""
+        if self.mode == "sample" and self.first is not None and position >= self.first:
+            return GREEDY
+        return self
+
+
+GREEDY = Sampling()
 
 
 @dataclass
@@ -294,13 +309,13 @@ def decode(
                 if dev not in action_idx_dev:
                     action_idx_dev[dev] = action_idx.to(dev)
                 act = logits.index_select(0, action_idx_dev[dev]).float().cpu().numpy()
-                tok = int(vocab.fast_text_ids[_choose_allowed(act, ok, sampling, rng)])
+                tok = int(vocab.fast_text_ids[_choose_allowed(act, ok, sampling.at(a), rng)])
                 masks[pos] = vocab.fast_text_ids[ok]
             else:
                 stop = "dead_end"
                 break
         else:
-            tok = _choose(logits, sampling, gen)
+            tok = _choose(logits, sampling.at(a) if a >= 0 else sampling, gen)
         seq.append(tok)
         kinds.append("prefix" if a < 0 else "free")
         step_ms.append((time.perf_counter() - ts) * 1e3)
