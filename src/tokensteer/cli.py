@@ -183,10 +183,10 @@ def eval_(
     steer_seeds: Annotated[int, typer.Option(help="Steered block_bowl seeds per direction (0: none).")] = 20,
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks for autonomous runs.")] = "block_bowl,language_blocks,scattered_blocks",
     language_seeds: Annotated[Optional[int], typer.Option(help="Seeds per language_blocks instruction.")] = None,
-    execute: Annotated[int, typer.Option(help="Actions executed per chunk.")] = 8,
+    execute: Annotated[int, typer.Option(help="Actions executed per chunk.")] = 4,
     max_steps: Annotated[int, typer.Option(help="Control steps per episode.")] = 300,
     grammar: Annotated[bool, typer.Option(help="Grammar-constrained decoding.")] = True,
-    sample: Annotated[bool, typer.Option(help="Sample free tokens (else greedy).")] = False,
+    sample: Annotated[bool, typer.Option(help="Sample free tokens (else greedy); see --sample-first/--sample-chunks.")] = False,
     temperature: Annotated[float, typer.Option(help="Sampling temperature.")] = 1.0,
     top_p: Annotated[float, typer.Option(help="Sampling top-p.")] = 1.0,
     sample_first: Annotated[Optional[int], typer.Option(help="With --sample: sample only each chunk's first N action tokens.")] = None,
@@ -213,12 +213,13 @@ def eval_(
 
 @app.command()
 def demo(
-    direction: Annotated[str, typer.Option(help="Block to steer toward: left, right, forward or back.")] = "left",
+    direction: Annotated[str, typer.Option(help="Block to steer toward: left, right, forward or back.")] = "forward",
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
     magnitude: Annotated[float, typer.Option(help="Steering speed (m/s); the paper's experiment used 1.0.")] = 1.0,
     window_width: Annotated[int, typer.Option(help="Injection window w (tokens).")] = 2,
     window_start: Annotated[int, typer.Option(help="Injection start b (action-token index).")] = 0,
     max_steps: Annotated[int, typer.Option(help="Episode timeout in 15 Hz steps.")] = 300,
+    execute: Annotated[int, typer.Option(help="Actions of each chunk executed before the next query.")] = 4,
     out: Annotated[Path, typer.Option(help="Where the summary, plot and video go.")] = Path("runs/demo"),
     fast: Annotated[bool, typer.Option(help="Run the sim as fast as possible instead of at 15 Hz wall clock.")] = False,
 ) -> None:
@@ -226,6 +227,6 @@ def demo(
     from .demo import DemoOptions, run_demo
 
     options = DemoOptions(direction=direction, seed=seed, magnitude=magnitude, window_width=window_width, window_start=window_start,
-                          max_steps=max_steps, out_dir=out, real_time=not fast)
+                          max_steps=max_steps, execute_steps=execute, out_dir=out, real_time=not fast)
     summary = run_demo(options, report=lambda line: typer.echo(f"[demo] {line}"))
     typer.echo(json.dumps(summary, indent=2))

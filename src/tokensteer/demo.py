@@ -30,8 +30,9 @@ from .launcher import Launcher, client_settings
 
 @dataclass
 class DemoOptions:
-    direction: str = "left"
-    """Which block to steer toward: left, right, forward or back of the bowl."""
+    direction: str = "forward"
+    """Which block to steer toward: left, right, forward or back of the bowl (forward is the
+    direction the embedded policy follows reliably; see docs/embedded-policy.md)."""
     seed: int = 0
     magnitude: float = 1.0
     """Steering speed (m/s), as in the paper's injection-window experiment."""
@@ -40,6 +41,9 @@ class DemoOptions:
     window_start: int = 0
     window_width: int = 2
     max_steps: int = 300
+    execute_steps: int = 4
+    """Actions of each chunk the sim executes before the next query (the embedded policy was
+    evaluated with 4: it re-plans twice as often as DROID's 8)."""
     image_size: int = 96
     out_dir: Path = Path("runs/demo")
     real_time: bool = True
@@ -88,7 +92,7 @@ def demo_definitions(options: DemoOptions, policy_env: dict[str, str]) -> list[S
                    "TOKENSTEER_WINDOW_WIDTH": str(options.window_width)},
         "sim": {
             "TOKENSTEER_WIDTH": str(options.image_size), "TOKENSTEER_HEIGHT": str(options.image_size),
-            "TOKENSTEER_RECORD": "true", "TOKENSTEER_RECORD_ROOT": str((options.out_dir / "recordings").resolve()),
+            "TOKENSTEER_EXECUTE_STEPS": str(options.execute_steps), "TOKENSTEER_RECORD": "true", "TOKENSTEER_RECORD_ROOT": str((options.out_dir / "recordings").resolve()),
             "TOKENSTEER_REAL_TIME": str(options.real_time).lower(),
         },
     }

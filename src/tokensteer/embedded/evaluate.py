@@ -37,8 +37,8 @@ class EvalConfig:
     tasks: tuple[str, ...] = ("block_bowl", "language_blocks", "scattered_blocks")
     language_seeds: int | None = None
     """Seeds per language_blocks instruction (default: seeds // 4)."""
-    execute: int = 8
-    """Actions executed per chunk before re-querying."""
+    execute: int = 4
+    """Actions executed per chunk before re-querying (for run 3, 4 raised block_bowl success from 27.5 % to 67.5 %)."""
     max_steps: int = 300
     grammar: bool = True
     sampling: str = "greedy"

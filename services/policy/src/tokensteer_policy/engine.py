@@ -157,6 +157,6 @@ class PolicyEngine:
         digest = hashlib.sha256(b"".join(files[k] for k in sorted(files)) + json.dumps(
             {k: v.tolist() for k, v in act.items()}, sort_keys=True).encode()).hexdigest()[:10]
         version = s.spec_version or f"{s.backend}-{digest}"
-        sampling = Sampling(mode=s.sampling, temperature=s.temperature, top_p=s.top_p, seed=s.seed)
+        sampling = Sampling(mode=s.sampling, temperature=s.temperature, top_p=s.top_p, seed=s.seed, first=s.sample_first)
         return cls(model, codec, normalization=mode, stats=norm_stats, tokenizer_files=files, spec_version=version,
                    constrained=s.constrained, sampling=sampling, max_len=s.max_len)

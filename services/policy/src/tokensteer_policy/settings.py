@@ -44,6 +44,9 @@ class PolicySettings(ServiceSettings):
     temperature: float = Field(default=1.0, gt=0.0)
     top_p: float = Field(default=1.0, gt=0.0, le=1.0)
     seed: int | None = None
+    sample_first: int | None = Field(default=None, ge=0)
+    """With sampling "sample": sample only each chunk's first this-many action tokens (the
+    lowest-frequency ones, which pick the motion's mode), greedy after; None: every token."""
     max_len: int = Field(default=MAX_TOKENS, ge=2, le=MAX_TOKENS)
     """Most tokens in an action span (end marker included)."""
     action_clip: float | None = Field(default=1.0, gt=0.0)
