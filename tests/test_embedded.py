@@ -85,8 +85,8 @@ def test_approach_push_moves_the_tool_toward_the_experts_block():
         assert push.steps == 9
         start = env.physics.tool_pos
         to_block = env.physics.data.body(block).xpos[:2] - start[:2]
-        for step in range(push.steps):
-            env.step(np.r_[push(step), 0.0])
+        for _ in range(push.steps):
+            env.step(np.r_[push(), 0.0])
         moved = env.physics.tool_pos - start
     cos = moved[:2] @ to_block / (np.linalg.norm(moved[:2]) * np.linalg.norm(to_block))
     assert cos > 0.95 and abs(moved[2]) < 0.02

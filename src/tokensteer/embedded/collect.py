@@ -137,7 +137,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
         a = np.asarray(expert.act(env.physics), dtype=np.float64)
         noise = cfg.noise_corr * noise + k * sigma * rng.standard_normal(7)
         executed = a.copy()
-        executed[:7] = np.clip((push(step) if push and step < push.steps else a[:7]) + noise, -0.99, 0.99)
+        executed[:7] = np.clip((push() if push and step < push.steps else a[:7]) + noise, -0.99, 0.99)
         ext.append(frame.exterior)
         wri.append(frame.wrist)
         st.append(state_vector(frame))
@@ -178,7 +178,7 @@ class _Push:
     steps: int
     rotation: np.ndarray
 
-    def __call__(self, step: int) -> np.ndarray:
+    def __call__(self) -> np.ndarray:
         from tokensteer_sim.experts import CartesianController
 
         physics = self.env.physics

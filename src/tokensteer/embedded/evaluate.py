@@ -23,7 +23,6 @@ import numpy as np
 from .collect import state_vector
 
 
-
 @dataclass(frozen=True)
 class EvalConfig:
     """What to evaluate."""
@@ -113,13 +112,13 @@ class Runner:
         return encode_chunk(chunk, self.steer_spec).tolist()
 
     def episode(self, task: str, seed: int, instruction: str | None = None, steer: str | None = None) -> dict[str, Any]:
-        from tokensteer_policy.decoder import Sampling, decode
+        from tokensteer_policy.decoder import GREEDY, Sampling, decode
 
         cfg = self.cfg
         env = self.env(task)
         frame = env.reset(seed, instruction)
         sampling = (Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed, first=cfg.sample_first)
-                    if cfg.sampling == "sample" else Sampling())
+                    if cfg.sampling == "sample" else GREEDY)
         targets = _targets(env)
         rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in targets}
         reached = False
@@ -132,7 +131,7 @@ class Runner:
             ids = self.steering_ids(steer, env) if steering else []
             sampled = cfg.sample_chunks is None or chunks < cfg.sample_chunks
             r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
-                       w=cfg.w if steering else 0, sampling=sampling if sampled else Sampling(), max_len=120,
+                       w=cfg.w if steering else 0, sampling=sampling if sampled else GREEDY, max_len=120,
                        constraint=self.grammar)
             chunks += 1
             decode_ms.append(r.total_ms)

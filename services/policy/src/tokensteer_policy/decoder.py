@@ -315,7 +315,7 @@ def decode(
                 stop = "dead_end"
                 break
         else:
-            tok = _choose(logits, sampling.at(a) if a >= 0 else sampling, gen)
+            tok = _choose(logits, sampling.at(a), gen)  # prefix positions (a < 0) keep the rule
         seq.append(tok)
         kinds.append("prefix" if a < 0 else "free")
         step_ms.append((time.perf_counter() - ts) * 1e3)
