@@ -111,10 +111,12 @@ def test_pipeline_rate_release_and_ownership():
     d = pipe.feed(raw("discrete", 1.0, source="kb", direction="left"), 1.0)
     assert d.changed and d.state.direction == "left" and d.source == "kb"
     assert pipe.poll(1.05) is None
-    assert pipe.poll(1.1) is None  # between samples: re-send only after 1.5 periods of quiet
-    assert pipe.poll(1.16).state.direction == "left"
-    assert pipe.feed(raw("discrete", 1.2, source="kb", direction="left"), 1.2) is None
-    assert pipe.feed(raw("discrete", 1.27, source="kb", direction="left"), 1.27).state.direction == "left"  # rides on samples
+    assert pipe.poll(1.11).state.direction == "left"  # a quiet owner is re-sent every period
+    # a streaming owner: the re-send waits for the next sample and rides on it
+    assert pipe.feed(raw("discrete", 1.15, source="kb", direction="left"), 1.15) is None
+    assert pipe.feed(raw("discrete", 1.19, source="kb", direction="left"), 1.19) is None
+    assert pipe.poll(1.215) is None  # a period since the send, but a sample came 25 ms ago
+    assert pipe.feed(raw("discrete", 1.23, source="kb", direction="left"), 1.23).state.direction == "left"
     # another source cannot take over while kb is active
     assert pipe.feed(raw("discrete", 1.28, source="bci", direction="up"), 1.28) is None
     d = pipe.feed(raw("release", 1.3, source="kb"), 1.3)

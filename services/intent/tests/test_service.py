@@ -170,7 +170,7 @@ def test_steady_rate_while_active_and_release_on_timeout(feed):
         listener = Listener(svc)
         try:
             q.put(IntentInput.discrete("back"))
-            listener.next_active(direction="back")
+            first = listener.next_active(direction="back")
             t0 = time.time()
             got = []
             while time.time() - t0 < 1.0:
@@ -178,10 +178,11 @@ def test_steady_rate_while_active_and_release_on_timeout(feed):
                     got.append(listener.directions.get(timeout=0.1))
                 except queue.Empty:
                     pass
-            active = [t for t, m in got if m.active]
-            released = [t for t, m in got if not m.active]
-            assert 5 <= len(active) <= 10            # ~20 Hz until the 0.4 s timeout
-            assert len(released) == 1 and 0.3 < released[0] - t0 < 0.55
+            # the service's send stamps, not arrival times: delivery may bunch two messages together
+            active = [m.stamp for _, m in got if m.active]
+            released = [m.stamp for _, m in got if not m.active]
+            assert 5 <= len(active) <= 10            # 20 Hz re-sends until the 0.4 s timeout
+            assert len(released) == 1 and 0.3 < released[0] - first.stamp < 0.45
             assert np.all(np.diff(active) > 0.03)
         finally:
             listener.close()

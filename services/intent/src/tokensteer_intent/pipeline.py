@@ -4,7 +4,7 @@ Each source has its own `DirectionGate`. The first source to become active owns 
 it releases (or times out); then the most recently activated other active source takes over, if
 any. While a direction is active it is re-sent every `1/rate_hz` s (and at once on any change);
 a release is sent once at once, then re-sent every `1/idle_rate_hz` s so late joiners learn it.
-Re-sends ride on arriving samples when there are any (see `poll`).
+While the owner's samples stream in, re-sends ride on them (see `poll`).
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ class IntentPipeline:
         self.out = output or OutputSettings()
         self.gates: dict[str, DirectionGate] = {}
         self._activated_at: dict[str, float] = {}
+        self._sampled_at: dict[str, float] = {}
         self.owner: str | None = None
         self._last_sent: tuple | None = None
         self._last_sent_at = float("-inf")
@@ -58,6 +59,7 @@ class IntentPipeline:
         gate = self.gate(sample.source)
         was = gate.state.active
         state = gate.feed(sample, now)
+        self._sampled_at[sample.source] = now
         if state.active and not was:
             self._activated_at[sample.source] = now
         return self.poll(now, sample=True)
@@ -65,9 +67,10 @@ class IntentPipeline:
     def poll(self, now: float, sample: bool = False) -> Decision | None:
         """Apply timeouts and the steady rate; returns a message to send now, if any.
 
-        While samples stream in (`sample=True` from `feed`), re-sends ride on them, so each message
-        carries the newest sample's effect; a poll between samples re-sends only when the owner has
-        been quiet for half a period more (sparse sources, e.g. a held key between repeats)."""
+        A quiet owner (a held key between repeats, a single scripted press) is re-sent every period.
+        While the owner's samples stream in (one within the last period), a poll between samples
+        waits half a period longer, so the re-send rides on the next sample (`sample=True` from
+        `feed`) and carries its effect."""
         for gate in self.gates.values():
             gate.check(now)
         owner = self._choose()
@@ -82,7 +85,7 @@ class IntentPipeline:
         key = (state.active, state.direction, state.vector, owner) if state.active else (False,)
         changed = key != self._last_sent
         period = 1.0 / self.out.rate_hz if state.active else (1.0 / self.out.idle_rate_hz if self.out.idle_rate_hz else None)
-        if period is not None and state.active and not sample:
+        if period is not None and state.active and not sample and now - self._sampled_at.get(owner, float("-inf")) < period:
             period *= 1.5
         due = changed or (period is not None and now - self._last_sent_at >= period)
         if not due:
