@@ -6,7 +6,7 @@ import pytest
 
 from tokensteer_proto import codec
 from tokensteer_proto.errors import DecodeError
-from tokensteer_proto.messages import MESSAGE_TYPES, DirectionIntent, Observation, SteeringTokens
+from tokensteer_proto.messages import MESSAGE_TYPES, DirectionIntent, Observation, PolicySpec, SteeringTokens
 from tokensteer_proto.testing import sample_messages
 
 SAMPLES = sample_messages()
@@ -116,6 +116,16 @@ def test_inconsistent_steering_tokens_are_rejected():
     env["m"]["horizon"] = 9
     with pytest.raises(DecodeError):
         codec.decode(_repack(env), SteeringTokens)
+
+
+@pytest.mark.parametrize("field, value", [("execute_steps", 11), ("execute_steps", 0), ("image_size", [64]),
+                                          ("image_size", [4, 64]), ("image_size", [64, 4096])])
+def test_inconsistent_policy_spec_is_rejected(field, value):
+    spec = next(m for m in SAMPLES if isinstance(m, PolicySpec))
+    env = _envelope(spec)
+    env["m"][field] = value
+    with pytest.raises(DecodeError):
+        codec.decode(_repack(env), PolicySpec)
 
 
 def test_arrays_are_read_only():

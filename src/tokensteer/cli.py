@@ -219,7 +219,7 @@ def demo(
     window_width: Annotated[int, typer.Option(help="Injection window w (tokens).")] = 2,
     window_start: Annotated[int, typer.Option(help="Injection start b (action-token index).")] = 0,
     max_steps: Annotated[int, typer.Option(help="Episode timeout in 15 Hz steps.")] = 300,
-    execute: Annotated[int, typer.Option(help="Actions of each chunk executed before the next query.")] = 4,
+    execute: Annotated[Optional[int], typer.Option(help="Actions of each chunk executed before the next query (default: the policy's own; embedded: 4).")] = None,
     out: Annotated[Path, typer.Option(help="Where the summary, plot and video go.")] = Path("runs/demo"),
     fast: Annotated[bool, typer.Option(help="Run the sim as fast as possible instead of at 15 Hz wall clock.")] = False,
 ) -> None:

@@ -41,10 +41,10 @@ class DemoOptions:
     window_start: int = 0
     window_width: int = 2
     max_steps: int = 300
-    execute_steps: int = 4
-    """Actions of each chunk the sim executes before the next query (the embedded policy was
-    evaluated with 4: it re-plans twice as often as DROID's 8)."""
-    image_size: int = 96
+    execute_steps: int | None = None
+    """Actions of each chunk the sim executes before the next query; None: what the policy's spec
+    asks for (the embedded policy: 4, twice as often as DROID's 8). The sim renders at the size
+    the spec says the policy was trained at."""
     out_dir: Path = Path("runs/demo")
     real_time: bool = True
 
@@ -65,18 +65,16 @@ class DemoResult:
         return int(sum(len(t.ids) for t in self.traces))
 
 
-def policy_environment() -> tuple[dict[str, str], str, int | None]:
-    """Policy settings for the demo, a line saying which model it is, and its image side (px)."""
+def policy_environment() -> tuple[dict[str, str], str]:
+    """Policy settings for the demo and a line saying which model it is."""
     from tokensteer_policy.settings import EMBEDDED_DIR
 
-    config = EMBEDDED_DIR / "checkpoint" / "config.json"
-    if config.is_file():
-        side = int(json.loads(config.read_text())["image_resolution"][0])
+    if (EMBEDDED_DIR / "checkpoint" / "config.json").is_file():
         return ({"TOKENSTEER_BACKEND": "embedded"},
-                f"embedded policy {EMBEDDED_DIR} (trained in this sim; see docs/embedded-policy.md)", side)
+                f"embedded policy {EMBEDDED_DIR} (trained in this sim; see docs/embedded-policy.md)")
     return ({"TOKENSTEER_BACKEND": "tiny"},
             "NOT BUILT YET: no trained embedded policy is shipped; the policy service runs a RANDOMLY "
-            "initialised tiny pi0-FAST, so apart from the steered tokens its motion is meaningless", None)
+            "initialised tiny pi0-FAST, so apart from the steered tokens its motion is meaningless")
 
 
 def demo_definitions(options: DemoOptions, policy_env: dict[str, str]) -> list[ServiceDefinition]:
@@ -91,11 +89,12 @@ def demo_definitions(options: DemoOptions, policy_env: dict[str, str]) -> list[S
         "policy": {**policy_env, "TOKENSTEER_WINDOW_START": str(options.window_start),
                    "TOKENSTEER_WINDOW_WIDTH": str(options.window_width)},
         "sim": {
-            "TOKENSTEER_WIDTH": str(options.image_size), "TOKENSTEER_HEIGHT": str(options.image_size),
-            "TOKENSTEER_EXECUTE_STEPS": str(options.execute_steps), "TOKENSTEER_RECORD": "true", "TOKENSTEER_RECORD_ROOT": str((options.out_dir / "recordings").resolve()),
+            "TOKENSTEER_RECORD": "true", "TOKENSTEER_RECORD_ROOT": str((options.out_dir / "recordings").resolve()),
             "TOKENSTEER_REAL_TIME": str(options.real_time).lower(),
         },
     }
+    if options.execute_steps is not None:
+        overrides["sim"]["TOKENSTEER_EXECUTE_STEPS"] = str(options.execute_steps)
     return [replace(d, environment={**d.environment, **overrides.get(d.name, {})}) for d in load_definitions()]
 
 
@@ -112,8 +111,10 @@ def watch_episode(session: zenoh.Session, keys: Keys, options: DemoOptions, repo
     if not replies or replies[0].err is not None:
         raise RuntimeError(f"the sim did not start the episode: {replies[0].err.payload.to_string() if replies else 'no reply'}")
     started = codec.decode(replies[0].ok.payload.to_bytes(), EpisodeEvent)
-    report(f"episode {started.episode_id} started: {started.instruction!r}; steering {options.direction} at "
-           f"{options.magnitude} m/s for {options.steer_s} s, window b={options.window_start} w={options.window_width}")
+    d = started.detail
+    report(f"episode {started.episode_id} started: {started.instruction!r}; cameras {d.get('width')}x{d.get('height')}, "
+           f"{d.get('execute_steps')} actions a chunk; steering {options.direction} at {options.magnitude} m/s for "
+           f"{options.steer_s} s, window b={options.window_start} w={options.window_width}")
     result = DemoResult()
     deadline = time.monotonic() + options.max_steps / 15.0 * 4 + 120
     models = {keys.robot_state: RobotState, keys.policy_trace: DecodeTrace, keys.sim_events: EpisodeEvent}
@@ -221,9 +222,7 @@ def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dic
     if options.direction not in DIRECTIONS:
         raise ValueError(f"direction must be one of {tuple(DIRECTIONS)}")
     options.out_dir.mkdir(parents=True, exist_ok=True)
-    policy_env, model_line, side = policy_environment()
-    if side is not None:
-        options = replace(options, image_size=side)  # render what the policy was trained on
+    policy_env, model_line = policy_environment()
     report(f"policy: {model_line}")
     launcher = Launcher(demo_definitions(options, policy_env), namespace=f"demo-{int(time.time())}", startup_timeout_s=120, report=report)
     try:

@@ -41,6 +41,9 @@ MAX_TOKENS = 256
 MAX_HORIZON = 64
 MAX_ACTION_DIM = 32
 
+ImageSide = Annotated[int, Field(ge=8, le=MAX_IMAGE_SIDE)]
+"""One side of a camera image, in pixels."""
+
 
 class Message(BaseModel):
     """Base of every wire message: strict, frozen, finite, versioned."""
@@ -223,9 +226,17 @@ class PolicySpec(Message):
     tokenizer_files: dict[Annotated[str, StringConstraints(max_length=128)], bytes] = Field(max_length=16)
     """The FAST processor directory, file name -> contents (loadable with `fast.load_blob`)."""
     prompt_format: Text = ""
+    image_size: tuple[ImageSide, ImageSide] | None = None
+    """(height, width) of the camera images the policy was trained on; the sim renders at this size
+    unless told otherwise. None: any size (the policy resizes)."""
+    execute_steps: Annotated[int, Field(ge=1, le=MAX_HORIZON)] | None = None
+    """Actions of each chunk to run before the next query, when the policy was tuned for a number
+    (the sim follows it unless told otherwise). None: the sim's default (DROID: 8)."""
 
     @model_validator(mode="after")
     def _stats_fit(self) -> Self:
+        if self.execute_steps is not None and self.execute_steps > self.horizon:
+            raise ValueError(f"execute_steps {self.execute_steps} exceeds the horizon {self.horizon}")
         need = {"quantile": ("q01", "q99"), "mean_std": ("mean", "std"), "identity": ()}[self.normalization]
         for name in need:
             arr = getattr(self.stats, name)

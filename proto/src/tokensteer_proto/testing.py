@@ -81,7 +81,7 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
         PolicySpec(
             **head(10), spec_version="spec-1", horizon=10, action_dim=8, normalization="quantile",
             stats=NormStats(q01=-np.ones(8), q99=np.ones(8)), tokenizer_files={"processor_config.json": b"{}", "tokenizer.json": b"{}"},
-            prompt_format="Task: {prompt}, State: {state};\n",
+            prompt_format="Task: {prompt}, State: {state};\n", image_size=(224, 224), execute_steps=8,
         ),
         DecodeTrace(
             **head(11), episode_id="ep-1", step=3, ids=np.array([5, 6, 7], dtype=np.int64), forced=np.array([True, True, False]),

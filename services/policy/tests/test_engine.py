@@ -11,6 +11,7 @@ from tokensteer_policy.engine import PolicyEngine, read_stats
 from tokensteer_policy.settings import PolicySettings
 from tokensteer_policy.testing import constant_chunk, make_obs
 from tokensteer_proto import fast
+from tokensteer_proto.errors import SpecMismatchError
 from tokensteer_proto.messages import PolicySpec
 
 
@@ -27,6 +28,21 @@ def test_spec_carries_stats_and_a_loadable_tokenizer(engine, tiny_ckpt):
     tok = fast.load_blob(dict(spec.tokenizer_files))
     assert tok.fingerprint() == fast.FastTokenizer.load(tiny_ckpt.fast_tokenizer).fingerprint()
     assert tok.vocab_size == engine.model.vocab.fast_size
+
+
+def test_spec_says_what_the_policy_was_trained_and_tuned_for(engine):
+    """The checkpoint's camera resolution; no open-loop length unless the settings give one."""
+    side = engine.model.policy.config.image_resolution
+    assert engine.image_size == (side[0], side[1]) and min(side) >= 8
+    assert engine.execute_steps is None
+    embedded = PolicyEngine.from_settings(PolicySettings(backend="embedded", device="cpu"))
+    assert (embedded.image_size, embedded.execute_steps) == ((64, 64), 4)  # what docs/embedded-policy.md measured
+
+
+def test_execute_steps_beyond_the_horizon_are_refused(engine):
+    with pytest.raises(SpecMismatchError, match="execute_steps 11"):
+        PolicyEngine(engine.model, engine.codec, normalization=engine.normalization, stats=engine.stats,
+                     tokenizer_files=engine.tokenizer_files, spec_version="x", execute_steps=11)
 
 
 def test_infer_steered_chunk_is_valid_and_unnormalised(engine, tiny_ckpt):

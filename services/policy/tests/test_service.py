@@ -76,7 +76,8 @@ def test_spec_is_announced_at_start_and_on_change(engine, tiny_ckpt):
         with zenoh.open(conf) as client:
             sub = client.declare_subscriber(svc.keys.policy_spec, lambda smp: got.put(codec.decode(smp.payload.to_bytes(), PolicySpec)))
             reply = next(iter(client.get(svc.keys.policy_spec, timeout=5)))
-            assert codec.decode(reply.ok.payload.to_bytes(), PolicySpec).spec_version == "spec-a"
+            first = codec.decode(reply.ok.payload.to_bytes(), PolicySpec)
+            assert first.spec_version == "spec-a" and first.image_size == engine.image_size is not None
             other = PolicyEngine(engine.model, engine.codec, normalization=engine.normalization, stats=engine.stats,
                                  tokenizer_files=engine.tokenizer_files, spec_version="spec-b")
             svc._steering = tokens(fast.FastTokenizer.load(tiny_ckpt.fast_tokenizer))

@@ -25,22 +25,23 @@ class FakePolicy(Service):
     name = "policy"
 
     def __init__(self, settings: ServiceSettings, make: Callable[[Observation], np.ndarray | None], steered: bool = False,
-                 spec_action_dim: int | None = None) -> None:
+                 spec: dict | None = None) -> None:
         super().__init__(settings)
         self.make = make
         self.steered = steered
-        self.spec_action_dim = spec_action_dim
+        self.spec = spec
+        """PolicySpec fields that differ from a plain 8-D joint-velocity spec; None: serve no spec."""
         self.observations: list[Observation] = []
 
     def setup(self) -> None:
         self.serve(self.keys.policy_infer, Observation, self.on_observation)
-        if self.spec_action_dim is not None:
+        if self.spec is not None:
             self.serve(self.keys.policy_spec, None, self.on_spec)
 
     def on_spec(self) -> PolicySpec:
-        d = self.spec_action_dim
-        return self.message(PolicySpec, spec_version="fake", horizon=10, action_dim=d, normalization="identity",
-                            stats=NormStats(), tokenizer_files={})
+        fields = {"spec_version": "fake", "horizon": 10, "action_dim": 8, "normalization": "identity",
+                  "stats": NormStats(), "tokenizer_files": {}, **self.spec}
+        return self.message(PolicySpec, **fields)
 
     def on_observation(self, obs: Observation) -> ActionChunk:
         self.observations.append(obs)

@@ -71,13 +71,13 @@ def wait_until_seen(sim: SimService, service: str, timeout: float = 10.0) -> Non
 def rig(request):
     """A sim service, a fake policy and a client, in a fresh namespace."""
     make, sim_overrides, *rest = request.param if hasattr(request, "param") else (constant_chunk(0.3), {})
-    spec_dim = rest[0] if rest else None
+    spec = rest[0] if rest else None
     ns = f"simtest{next(_ns)}x{int(time.time() * 1000) % 10**8}"
-    sim = SimService(SimSettings(namespace=ns, width=32, height=32, real_time=False, chunk_timeout_s=0.4,
-                                 zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), **sim_overrides))
+    settings = {"width": 32, "height": 32, "real_time": False, "chunk_timeout_s": 0.4, **sim_overrides}
+    sim = SimService(SimSettings(namespace=ns, zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), **settings))
     with sim:
         loc = sim.listen_locators()
-        policy = FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), make, spec_action_dim=spec_dim)
+        policy = FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), make, spec=spec)
         with policy:
             client = Client(sim.keys, loc)
             wait_until_seen(sim, "policy")
@@ -144,11 +144,40 @@ def test_stop_ends_the_episode(rig) -> None:
     assert ev.kind == "stopped" and sim.episode is None
 
 
-@pytest.mark.parametrize("rig", [(constant_chunk(0.3), {}, 7)], indirect=True)
+@pytest.mark.parametrize("rig", [(constant_chunk(0.3), {}, {"action_dim": 7})], indirect=True)
 def test_policy_with_another_action_space_is_refused(rig) -> None:
     sim, policy, client = rig
     reply = client.command(action="start", task="block_bowl", seed=0)
     assert isinstance(reply, str) and "SpecMismatchError" in reply and sim.episode is None
+
+
+@pytest.mark.parametrize("rig", [(constant_chunk(0.3), {"width": None, "height": None},
+                                  {"image_size": (40, 48), "execute_steps": 4})], indirect=True)
+def test_cameras_and_open_loop_steps_follow_the_policy_spec(rig) -> None:
+    sim, policy, client = rig
+    started = client.command(action="start", task="block_bowl", seed=0, max_steps=12)
+    assert started.detail == {"width": 48, "height": 40, "execute_steps": 4}
+    client.wait_for("timeout")
+    assert [o.step for o in policy.observations] == [0, 4, 8]
+    assert policy.observations[0].exterior_image.shape == (40, 48, 3)
+
+
+@pytest.mark.parametrize("rig", [(constant_chunk(0.3), {"execute_steps": 5}, {"image_size": (40, 48), "execute_steps": 4})],
+                         indirect=True)
+def test_explicit_sim_settings_win_over_the_policy_spec(rig) -> None:
+    sim, policy, client = rig
+    started = client.command(action="start", task="block_bowl", seed=0, max_steps=10)
+    assert started.detail == {"width": 32, "height": 32, "execute_steps": 5}
+    client.wait_for("timeout")
+    assert [o.step for o in policy.observations] == [0, 5]
+    assert policy.observations[0].wrist_image.shape == (32, 32, 3)
+
+
+@pytest.mark.parametrize("rig", [(constant_chunk(0.3), {"width": None, "height": None, "execute_steps": None})], indirect=True)
+def test_without_a_spec_the_sim_uses_its_defaults(rig) -> None:
+    sim, policy, client = rig
+    started = client.command(action="start", task="block_bowl", seed=0, max_steps=1)
+    assert started.detail == {"width": 224, "height": 224, "execute_steps": 8}
 
 
 def test_success_event_carries_the_task_facts() -> None:

@@ -21,7 +21,7 @@ from .codec import ActionCodec, Decoded
 from .decoder import DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
-from .settings import EMBEDDED_DIR, PolicySettings
+from .settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS, PolicySettings
 from .tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR, build_tiny_checkpoint, read_arch
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,12 @@ def read_stats(checkpoint: Path, stats_file: Path | None = None) -> dict[str, di
         feature, _, stat = key.rpartition(".")
         out.setdefault(feature, {})[stat] = value.astype(np.float64)
     return out
+
+
+def _image_size(config: Any) -> tuple[int, int] | None:
+    """The checkpoint's camera resolution (LeRobot's `image_resolution`), if it declares one."""
+    size = getattr(config, "image_resolution", None)
+    return (int(size[0]), int(size[1])) if size else None
 
 
 def fast_blob(directory: Path) -> dict[str, bytes]:
@@ -84,11 +90,14 @@ class PolicyEngine:
 
     def __init__(self, model: Pi0FastModel, codec: ActionCodec, *, normalization: str, stats: NormStats,
                  tokenizer_files: dict[str, bytes], spec_version: str, constrained: bool = True,
-                 sampling: Sampling = Sampling(), max_len: int = 256) -> None:
+                 sampling: Sampling = Sampling(), max_len: int = 256, image_size: tuple[int, int] | None = None,
+                 execute_steps: int | None = None) -> None:
         self.model = model
         self.codec = codec
         if codec.vocab_size != model.vocab.fast_size:
             raise SpecMismatchError(f"FAST processor has {codec.vocab_size} ids, the model maps {model.vocab.fast_size}")
+        if execute_steps is not None and not 1 <= execute_steps <= codec.horizon:
+            raise SpecMismatchError(f"execute_steps {execute_steps} must be within 1..{codec.horizon} (the horizon)")
         self.grammar = codec.grammar()
         self.normalization = normalization
         self.stats = stats
@@ -97,6 +106,10 @@ class PolicyEngine:
         self.constrained = constrained
         self.sampling = sampling
         self.max_len = max_len
+        self.image_size = image_size
+        """(height, width) the policy's cameras were trained at, announced in the spec."""
+        self.execute_steps = execute_steps
+        """Actions of each chunk to run open loop, announced in the spec (None: the sim's default)."""
 
     @property
     def horizon(self) -> int:
@@ -158,5 +171,7 @@ class PolicyEngine:
             {k: v.tolist() for k, v in act.items()}, sort_keys=True).encode()).hexdigest()[:10]
         version = s.spec_version or f"{s.backend}-{digest}"
         sampling = Sampling(mode=s.sampling, temperature=s.temperature, top_p=s.top_p, seed=s.seed, first=s.sample_first)
+        execute = s.execute_steps or (EMBEDDED_EXECUTE_STEPS if s.backend == "embedded" else None)
         return cls(model, codec, normalization=mode, stats=norm_stats, tokenizer_files=files, spec_version=version,
-                   constrained=s.constrained, sampling=sampling, max_len=s.max_len)
+                   constrained=s.constrained, sampling=sampling, max_len=s.max_len,
+                   image_size=_image_size(policy.config), execute_steps=execute)

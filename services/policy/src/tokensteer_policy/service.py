@@ -76,7 +76,7 @@ class PolicyService(Service):
         e = self.engine
         return self.message(PolicySpec, spec_version=e.spec_version, horizon=e.horizon, action_dim=e.action_dim,
                             normalization=e.normalization, stats=e.stats, tokenizer_files=e.tokenizer_files,
-                            prompt_format=PROMPT_FORMAT)
+                            prompt_format=PROMPT_FORMAT, image_size=e.image_size, execute_steps=e.execute_steps)
 
     def swap_engine(self, engine: PolicyEngine) -> None:
         """Serve another model (safe from any thread): applied on the service thread before the next

@@ -7,12 +7,14 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from tokensteer_proto.messages import MAX_TOKENS
+from tokensteer_proto.messages import MAX_HORIZON, MAX_TOKENS
 from tokensteer_proto.settings import ServiceSettings
 
 
 EMBEDDED_DIR = Path(__file__).resolve().parent / "embedded"
 """The shipped policy: `checkpoint/`, `text_tokenizer/`, `fast_tokenizer/` (docs/embedded-policy.md)."""
+EMBEDDED_EXECUTE_STEPS = 4
+"""Actions of each chunk the embedded policy runs open loop: 67.5 % block_bowl success at 4, 27.5 % at 8."""
 
 
 class PolicySettings(ServiceSettings):
@@ -53,6 +55,9 @@ class PolicySettings(ServiceSettings):
     """Valid chunks are clipped to [-action_clip, action_clip] before they are sent, as the DROID
     runtime clips the policy's actions (FAST quantisation overshoots ±1 slightly); None: send as
     decoded (the sim then refuses any out-of-range chunk and holds)."""
+    execute_steps: int | None = Field(default=None, ge=1, le=MAX_HORIZON)
+    """Actions of each chunk the sim should run before the next query, announced in the spec.
+    Default: `EMBEDDED_EXECUTE_STEPS` for the embedded policy; none for the others (the sim's own, 8)."""
     steering_enabled: bool = True
     window_start: int = Field(default=0, ge=0, le=MAX_TOKENS)
     window_width: int = Field(default=2, ge=0, le=MAX_TOKENS)

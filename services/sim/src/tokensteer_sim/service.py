@@ -51,6 +51,7 @@ class Episode:
     seed: int
     instruction: str
     max_steps: int
+    execute_steps: int
     recorder: EpisodeRecorder | None = None
     actions: collections.deque = field(default_factory=collections.deque)
     chunk: ActionChunk | None = None
@@ -116,43 +117,50 @@ class SimService(Service):
         return self.message(EpisodeEvent, episode_id="none", kind="stopped", task=task, seed=cmd.seed,
                             instruction=env.instruction, detail={"reset": True})
 
-    def _env_for(self, task: str) -> SimEnv:
-        if self.env is None or self.env.task.name != task:
+    def _env_for(self, task: str, size: tuple[int, int] | None = None) -> SimEnv:
+        """The scene of `task` rendering at `size` (default: the current size, else the settings')."""
+        if size is None:
+            size = (self.env.cameras.width, self.env.cameras.height) if self.env else self.settings.camera_size(None)
+        current = self.env and (self.env.task.name, self.env.cameras.width, self.env.cameras.height)
+        if current != (task, *size):
             if self.env is not None:
                 self.env.close()
             self.env = None
-            self.env = SimEnv(task, self.settings.width, self.settings.height, render=True, shadows=self.settings.shadows)
+            self.env = SimEnv(task, *size, render=True, shadows=self.settings.shadows)
         return self.env
 
-    def _check_policy_spec(self) -> None:
-        """Refuse a policy that declares another action space (no spec served: nothing to check)."""
+    def _policy_spec(self) -> PolicySpec | None:
+        """The policy's spec (None when none is served); refuses one that declares another action space."""
         timeout = self.settings.policy_spec_timeout_s
         if timeout <= 0:
-            return
+            return None
         try:
             spec = self.query(self.keys.policy_spec, None, PolicySpec, timeout_s=timeout)
         except (QueryError, DecodeError) as exc:
             self.log.info("no policy spec to check", extra={"reason": str(exc)[:200]})
-            return
+            return None
         if spec.action_dim != robot.ACTION_DIM or spec.action_space != "joint_velocity" or abs(spec.control_hz - robot.CONTROL_HZ) > 1e-6:
             raise SpecMismatchError(
                 f"policy {spec.spec_version} speaks {spec.action_dim}-D {spec.action_space} at {spec.control_hz} Hz; "
                 f"the sim executes {robot.ACTION_DIM}-D joint_velocity at {robot.CONTROL_HZ} Hz")
+        return spec
 
     def _start(self, cmd: EpisodeCommand) -> EpisodeEvent:
         if self.episode is not None:
             self._end("stopped", {"reason": "a new episode was started"})
-        self._check_policy_spec()
-        env = self._env_for(cmd.task)
+        spec = self._policy_spec()
+        width, height = self.settings.camera_size(spec)
+        env = self._env_for(cmd.task, (width, height))
         env.reset(cmd.seed, cmd.instruction)  # TaskError (bad instruction) -> error reply, nothing starts
         self._episodes += 1
         episode_id = f"{cmd.task}-s{cmd.seed}-{int(time.time())}-{self._episodes}"[:64]
         recorder = None
         if self.settings.record:
-            recorder = EpisodeRecorder(self.settings.record_root, episode_id, 15, self.settings.width, self.settings.height)
+            recorder = EpisodeRecorder(self.settings.record_root, episode_id, 15, width, height)
         self.episode = Episode(episode_id, cmd.task, cmd.seed, env.instruction, cmd.max_steps or self.settings.max_steps,
-                               recorder=recorder, next_step_at=time.monotonic() + CONTROL_PERIOD)
-        event = self._event("started")
+                               self.settings.execute_for(spec), recorder=recorder,
+                               next_step_at=time.monotonic() + CONTROL_PERIOD)
+        event = self._event("started", {"width": width, "height": height, "execute_steps": self.episode.execute_steps})
         self.publish(self.keys.sim_events, event)
         self._publish_state(self.episode)
         return event
@@ -261,7 +269,7 @@ class SimService(Service):
                 self.publish(self.keys.sim_events, self._event("resumed", {"holds": ep.holds}))
             ep.holding = False
             ep.chunk, ep.chunk_step, ep.chunks = chunk, 0, ep.chunks + 1
-            ep.actions = collections.deque(actions[: self.settings.execute_steps])
+            ep.actions = collections.deque(actions[: ep.execute_steps])
             ep.first_images = (pending.exterior, pending.wrist)
             self.count("chunks")
 

@@ -5,22 +5,29 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import Field, model_validator
+from tokensteer_proto.messages import PolicySpec
 from tokensteer_proto.settings import ServiceSettings
+
+
+DEFAULT_IMAGE_SIDE = 224
+DEFAULT_EXECUTE_STEPS = 8
 
 
 class SimSettings(ServiceSettings):
     """Settings of the sim service."""
 
-    width: int = Field(default=224, ge=8, le=512)
-    """Camera image width (pixels); 224 for pi0-FAST, smaller for the embedded policy."""
-    height: int = Field(default=224, ge=8, le=512)
-    """Camera image height (pixels)."""
+    width: int | None = Field(default=None, ge=8, le=512)
+    """Camera image width (pixels). Default: the size the policy's spec says it was trained at
+    (64 for the embedded policy, 224 for pi0-FAST), else `DEFAULT_IMAGE_SIDE`."""
+    height: int | None = Field(default=None, ge=8, le=512)
+    """Camera image height (pixels); default as for `width`."""
     shadows: bool = False
     """Render shadows (costs ~40 ms a frame on CPU)."""
     real_time: bool = True
     """True: 15 Hz on the wall clock, like the robot. False: as fast as possible (the policy's latency costs no sim time)."""
-    execute_steps: int = Field(default=8, ge=1, le=64)
-    """Actions of each chunk executed open loop before the next query (DROID: 8 of 10)."""
+    execute_steps: int | None = Field(default=None, ge=1, le=64)
+    """Actions of each chunk executed open loop before the next query. Default: what the policy's
+    spec asks for (the embedded policy: 4), else `DEFAULT_EXECUTE_STEPS` (DROID: 8 of 10)."""
     chunk_timeout_s: float = Field(default=0.5, gt=0.0, le=30.0)
     """Deadline for the policy's chunk, from when the observation is sent; past it the arm holds."""
     max_steps: int = Field(default=600, ge=1, le=100_000)
@@ -35,6 +42,15 @@ class SimSettings(ServiceSettings):
     """At each start, ask `policy/spec` (this long) and refuse a policy whose action space is not ours; 0 skips."""
     tick_hz: float = Field(default=200.0, ge=20.0, le=2000.0)
     """How often the robot loop checks its schedule, replies and deadlines."""
+
+    def camera_size(self, spec: PolicySpec | None) -> tuple[int, int]:
+        """(width, height) to render at: these settings, else the policy's training size, else the default."""
+        h, w = spec.image_size if spec is not None and spec.image_size else (DEFAULT_IMAGE_SIDE, DEFAULT_IMAGE_SIDE)
+        return self.width or w, self.height or h
+
+    def execute_for(self, spec: PolicySpec | None) -> int:
+        """Actions of each chunk to run open loop: this setting, else the policy's, else the default."""
+        return self.execute_steps or (spec.execute_steps if spec is not None else None) or DEFAULT_EXECUTE_STEPS
 
     @model_validator(mode="after")
     def _check(self) -> "SimSettings":
