@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from tokensteer_policy.decoder import Sampling
 from tokensteer_policy.engine import PolicyEngine
 from tokensteer_policy.service import PolicyService
 from tokensteer_policy.settings import PolicySettings
@@ -102,3 +103,17 @@ def test_valid_chunks_are_clipped_to_the_action_box_like_the_droid_runtime(engin
     assert np.array_equal(unclipped._clip(overshoot), overshoot)
     chunk = svc.on_infer(make_obs(0, episode_id="ep"))
     assert not chunk.valid or np.all(np.abs(chunk.actions) <= 1.0)
+
+
+def test_only_each_episodes_first_chunks_are_sampled(engine):
+    """sample_chunks=1: an episode's first chunk is sampled, the next ones are greedy; a new episode samples again."""
+    sampler = PolicyEngine(engine.model, engine.codec, normalization=engine.normalization, stats=engine.stats,
+                           tokenizer_files=engine.tokenizer_files, spec_version="spec-a",
+                           sampling=Sampling("sample", temperature=3.0, seed=0), sample_chunks=1)
+    svc = PolicyService(settings(steering_enabled=False), sampler)
+    greedy = engine.infer(make_obs(1, episode_id="a")).result.fast_ids.tolist()
+    ids = []
+    for episode in ("a", "a", "a", "b"):
+        svc.on_infer(make_obs(1, episode_id=episode))
+        ids.append(svc._traces[-1][1].fast_ids.tolist())
+    assert ids[0] != greedy and ids[1] == ids[2] == greedy and ids[3] != greedy

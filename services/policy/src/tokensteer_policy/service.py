@@ -38,6 +38,8 @@ class PolicyService(Service):
         self._steering: SteeringTokens | None = None
         self._traces: list[tuple[Observation, object, object, str]] = []
         self._next_engine: PolicyEngine | None = None
+        self._episode_chunks: tuple[str | None, int] = (None, 0)
+        """(episode, chunks decoded for it so far): the engine samples only an episode's first chunks."""
         self._control_in = self._steering_in = None  # inboxes, declared in setup()
         self._spec = self._make_spec()
 
@@ -132,8 +134,11 @@ class PolicyService(Service):
         self.count(f"steering_{why}")
         ids = tok.ids.tolist() if tok is not None else []
         b, w = (self.b, self.w) if tok is not None else (0, 0)
+        episode, n = self._episode_chunks
+        n = n if obs.episode_id == episode else 0
+        self._episode_chunks = (obs.episode_id, n + 1)
         try:
-            inf = self.engine.infer(obs, ids, b, w)
+            inf = self.engine.infer(obs, ids, b, w, chunk_index=n)
         except Exception as exc:  # a decode failure is an invalid chunk, never a crash
             self.count("decode_errors")
             self.log.exception("decode failed")

@@ -49,6 +49,10 @@ class PolicySettings(ServiceSettings):
     sample_first: int | None = Field(default=None, ge=0)
     """With sampling "sample": sample only each chunk's first this-many action tokens (the
     lowest-frequency ones, which pick the motion's mode), greedy after; None: every token."""
+    sample_chunks: int | None = Field(default=None, ge=1)
+    """With sampling "sample": sample only each episode's first this-many chunks, greedy after;
+    None: every chunk. With `sample_first=2` and 1, the embedded policy picks each of the four
+    blocks of the ambiguous instruction (docs/embedded-policy.md)."""
     max_len: int = Field(default=MAX_TOKENS, ge=2, le=MAX_TOKENS)
     """Most tokens in an action span (end marker included)."""
     action_clip: float | None = Field(default=1.0, gt=0.0)
