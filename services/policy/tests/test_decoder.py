@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tokensteer_policy.decoder import END_FAST_ID, Sampling, decode
+from tokensteer_policy.decoder import END_FAST_ID, GREEDY, Sampling, decode
 from tokensteer_policy.grammar import FastGrammar
 from tokensteer_policy.model import Vocab
 
@@ -116,6 +116,14 @@ def test_sampling_only_the_first_tokens_is_greedy_after(constrained):
     assert decode(FakeModel(end_bias=-50.0), "o", sampling=Sampling("sample", seed=1, first=0), **kw).text_ids == greedy.text_ids
     with pytest.raises(ValueError):
         Sampling("sample", first=-1)
+
+
+def test_sampling_only_an_episodes_first_chunks():
+    rule = Sampling("sample", 2.0, seed=0, first=2, chunks=2)
+    assert [rule.for_chunk(i) for i in range(4)] == [rule, rule, GREEDY, GREEDY]
+    assert Sampling("sample").for_chunk(10**6).mode == "sample"  # chunks=None: every chunk
+    with pytest.raises(ValueError):
+        Sampling("sample", chunks=0)
 
 
 @pytest.mark.parametrize("b,w", [(0, 0), (0, 2), (1, 2), (2, 3), (4, 1)])

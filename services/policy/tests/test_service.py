@@ -109,7 +109,7 @@ def test_only_each_episodes_first_chunks_are_sampled(engine):
     """sample_chunks=1: an episode's first chunk is sampled, the next ones are greedy; a new episode samples again."""
     sampler = PolicyEngine(engine.model, engine.codec, normalization=engine.normalization, stats=engine.stats,
                            tokenizer_files=engine.tokenizer_files, spec_version="spec-a",
-                           sampling=Sampling("sample", temperature=3.0, seed=0), sample_chunks=1)
+                           sampling=Sampling("sample", temperature=3.0, seed=0, chunks=1))
     svc = PolicyService(settings(steering_enabled=False), sampler)
     greedy = engine.infer(make_obs(1, episode_id="a")).result.fast_ids.tolist()
     ids = []

@@ -117,8 +117,8 @@ class Runner:
         cfg = self.cfg
         env = self.env(task)
         frame = env.reset(seed, instruction)
-        sampling = (Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed, first=cfg.sample_first)
-                    if cfg.sampling == "sample" else GREEDY)
+        sampling = (Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed, first=cfg.sample_first,
+                             chunks=cfg.sample_chunks) if cfg.sampling == "sample" else GREEDY)
         targets = _targets(env)
         rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in targets}
         reached = False
@@ -129,9 +129,8 @@ class Runner:
         while step < cfg.max_steps:
             steering = steer is not None and step / 15.0 < cfg.steer_s
             ids = self.steering_ids(steer, env) if steering else []
-            sampled = cfg.sample_chunks is None or chunks < cfg.sample_chunks
             r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
-                       w=cfg.w if steering else 0, sampling=sampling if sampled else GREEDY, max_len=120,
+                       w=cfg.w if steering else 0, sampling=sampling.for_chunk(chunks), max_len=120,
                        constraint=self.grammar)
             chunks += 1
             decode_ms.append(r.total_ms)

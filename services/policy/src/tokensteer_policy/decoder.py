@@ -36,6 +36,8 @@ class Sampling:
     """With mode "sample": sample only the first `first` action-span positions, greedy after
     (None: every position). Sampling the chunk's first, lowest-frequency tokens picks a mode of a
     multi-modal policy; greedy afterwards keeps the rest of the chunk its most likely completion."""
+    chunks: int | None = None
+    """With mode "sample": sample only an episode's first `chunks` chunks, greedy after (None: all)."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("greedy", "sample"):
@@ -44,6 +46,12 @@ class Sampling:
             raise ValueError("temperature must be > 0 and top_p in (0, 1]")
         if self.first is not None and self.first < 0:
             raise ValueError("first must be >= 0 (or None for every position)")
+        if self.chunks is not None and self.chunks < 1:
+            raise ValueError("chunks must be >= 1 (or None for every chunk)")
+
+    def for_chunk(self, index: int) -> "Sampling":
+        """The rule for an episode's `index`-th chunk (greedy past `chunks`)."""
+        return GREEDY if self.chunks is not None and index >= self.chunks else self
 
     def at(self, position: int) -> "Sampling":
         """The rule for action-span `position` (greedy past `first`)."""

@@ -18,7 +18,7 @@ from tokensteer_proto.messages import NormStats
 from tokensteer_proto.normalize import Normalizer
 
 from .codec import ActionCodec, Decoded
-from .decoder import GREEDY, DecodeResult, Sampling, decode
+from .decoder import DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from .settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS, PolicySettings
@@ -90,8 +90,8 @@ class PolicyEngine:
 
     def __init__(self, model: Pi0FastModel, codec: ActionCodec, *, normalization: str, stats: NormStats,
                  tokenizer_files: dict[str, bytes], spec_version: str, constrained: bool = True,
-                 sampling: Sampling = Sampling(), sample_chunks: int | None = None, max_len: int = 256,
-                 image_size: tuple[int, int] | None = None, execute_steps: int | None = None) -> None:
+                 sampling: Sampling = Sampling(), max_len: int = 256, image_size: tuple[int, int] | None = None,
+                 execute_steps: int | None = None) -> None:
         self.model = model
         self.codec = codec
         if codec.vocab_size != model.vocab.fast_size:
@@ -105,8 +105,6 @@ class PolicyEngine:
         self.spec_version = spec_version
         self.constrained = constrained
         self.sampling = sampling
-        self.sample_chunks = sample_chunks
-        """`sampling` applies to an episode's first this-many chunks, greedy after (None: all)."""
         self.max_len = max_len
         self.image_size = image_size
         """(height, width) the policy's cameras were trained at, announced in the spec."""
@@ -125,10 +123,9 @@ class PolicyEngine:
               chunk_index: int = 0) -> Inference:
         """One decode (the episode's `chunk_index`-th); the chunk is un-normalised only when it
         decodes strictly to H x D."""
-        sampled = self.sample_chunks is None or chunk_index < self.sample_chunks
-        r = decode(self.model, observation, steering_ids, b=b, w=w, sampling=self.sampling if sampled else GREEDY,
-                   max_len=self.max_len,
-                   constraint=self.grammar if self.constrained else None, force_prefix=self.constrained or None)
+        r = decode(self.model, observation, steering_ids, b=b, w=w, sampling=self.sampling.for_chunk(chunk_index),
+                   max_len=self.max_len, constraint=self.grammar if self.constrained else None,
+                   force_prefix=self.constrained or None)
         ok, reason = r.well_formed
         chunk = self.codec.decode(r.action_fast_ids) if ok else Decoded(False, reason)
         return Inference(r, chunk)
@@ -176,8 +173,9 @@ class PolicyEngine:
         digest = hashlib.sha256(b"".join(files[k] for k in sorted(files)) + json.dumps(
             {k: v.tolist() for k, v in act.items()}, sort_keys=True).encode()).hexdigest()[:10]
         version = s.spec_version or f"{s.backend}-{digest}"
-        sampling = Sampling(mode=s.sampling, temperature=s.temperature, top_p=s.top_p, seed=s.seed, first=s.sample_first)
+        sampling = Sampling(mode=s.sampling, temperature=s.temperature, top_p=s.top_p, seed=s.seed, first=s.sample_first,
+                            chunks=s.sample_chunks)
         execute = s.execute_steps or (EMBEDDED_EXECUTE_STEPS if s.backend == "embedded" else None)
         return cls(model, codec, normalization=mode, stats=norm_stats, tokenizer_files=files, spec_version=version,
-                   constrained=s.constrained, sampling=sampling, sample_chunks=s.sample_chunks, max_len=s.max_len,
+                   constrained=s.constrained, sampling=sampling, max_len=s.max_len,
                    image_size=_image_size(policy.config), execute_steps=execute)
