@@ -43,7 +43,6 @@ class IntentPipeline:
         self.out = output or OutputSettings()
         self.gates: dict[str, DirectionGate] = {}
         self._activated_at: dict[str, float] = {}
-        self._sampled_at: dict[str, float] = {}
         self.owner: str | None = None
         self._last_sent: tuple | None = None
         self._last_sent_at = float("-inf")
@@ -59,7 +58,6 @@ class IntentPipeline:
         gate = self.gate(sample.source)
         was = gate.state.active
         state = gate.feed(sample, now)
-        self._sampled_at[sample.source] = now
         if state.active and not was:
             self._activated_at[sample.source] = now
         return self.poll(now, sample=True)
@@ -85,13 +83,18 @@ class IntentPipeline:
         key = (state.active, state.direction, state.vector, owner) if state.active else (False,)
         changed = key != self._last_sent
         period = 1.0 / self.out.rate_hz if state.active else (1.0 / self.out.idle_rate_hz if self.out.idle_rate_hz else None)
-        if period is not None and state.active and not sample and now - self._sampled_at.get(owner, float("-inf")) < period:
+        if period is not None and state.active and not sample and self._streaming(owner, now, period):
             period *= 1.5
         due = changed or (period is not None and now - self._last_sent_at >= period)
         if not due:
             return None
         self._last_sent, self._last_sent_at = key, now
         return Decision(state, source, changed)
+
+    def _streaming(self, source: str, now: float, period: float) -> bool:
+        """The source's last sample came within the last period (its next one is due soon)."""
+        last = self.gates[source].last_received
+        return last is not None and now - last < period
 
     def _choose(self) -> str | None:
         if self.owner is not None and self.gates[self.owner].state.active:
