@@ -159,13 +159,13 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
 def _chosen_block(env) -> str | None:
     """The block the expert will pick, known before it starts (so the push can aim at it).
 
-    block_bowl's random block is drawn from the env's rng exactly as the task's expert draws it,
-    so datasets recorded before the push existed are reproduced seed for seed.
+    block_bowl's random block is the task's own draw from the env's rng, taken here instead of in
+    `expert()`, so datasets recorded before the push existed are reproduced seed for seed.
     """
     task = env.task
-    if getattr(task, "has_bowl", False) and hasattr(task, "block_in"):
-        return sorted(task.blocks)[int(env.rng.integers(len(task.blocks)))]
-    return getattr(task, "target", None) if getattr(task, "has_bowl", False) else None
+    if not getattr(task, "has_bowl", False):
+        return None
+    return task.random_block(env.rng) if hasattr(task, "random_block") else getattr(task, "target", None)
 
 
 @dataclass
@@ -177,13 +177,13 @@ class _Push:
     speed: float
     steps: int
     rotation: np.ndarray
+    controller: object
+    """A `tokensteer_sim.experts.CartesianController`."""
 
     def __call__(self) -> np.ndarray:
-        from tokensteer_sim.experts import CartesianController
-
         physics = self.env.physics
         goal = physics.tool_pos + 10.0 * np.array([*self.direction, 0.0])  # far away: the speed cap sets v
-        return CartesianController().joint_velocity(physics, goal, self.rotation, self.speed)
+        return self.controller.joint_velocity(physics, goal, self.rotation, self.speed)
 
     def describe(self) -> dict:
         return {"direction": [round(float(x), 3) for x in self.direction], "speed": round(self.speed, 3), "steps": self.steps}
@@ -196,7 +196,9 @@ def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: Collec
     direction = to_block / max(np.linalg.norm(to_block), 1e-9)
     speed = float(rng.uniform(*cfg.push_speed))
     steps = int(round(rng.uniform(*cfg.push_s) * FPS))
-    return _Push(env, direction, speed, steps, env.physics.tool_mat.copy())
+    from tokensteer_sim.experts import CartesianController
+
+    return _Push(env, direction, speed, steps, env.physics.tool_mat.copy(), CartesianController())
 
 
 def features(size: int) -> dict:

@@ -131,9 +131,11 @@ class BlockBowl(_BlockTask):
             if direction not in self.block_in:
                 raise TaskError(f"direction {direction!r} is not one of {sorted(self.block_in)}")
             block = self.block_in[direction]
-        if block is None:
-            block = sorted(self.blocks)[int(rng.integers(len(self.blocks)))]
-        return self.block_expert(physics, block)
+        return self.block_expert(physics, block if block is not None else self.random_block(rng))
+
+    def random_block(self, rng: np.random.Generator) -> str:
+        """The block the expert picks when given none: one draw from `rng`."""
+        return sorted(self.blocks)[int(rng.integers(len(self.blocks)))]
 
     def info(self) -> dict[str, Any]:
         picked = self.picked
