@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from tokensteer_proto.robot import CONTROL_HZ
+
 from .collect import state_vector
 
 
@@ -88,7 +90,7 @@ class Runner:
         norm = Normalizer("quantile", NormStats(q01=np.array(ac["q01"]), q99=np.array(ac["q99"])), 8)
         self.codec = ActionCodec(self.policy.action_tokenizer, 10, 8, norm)
         self.grammar = self.codec.grammar() if self.cfg.grammar else None
-        self.steer_spec = SteeringSpec("embedded", 10, 8, 15.0, norm, FastTokenizer.load(root / "fast_tokenizer"))
+        self.steer_spec = SteeringSpec("embedded", 10, 8, CONTROL_HZ, norm, FastTokenizer.load(root / "fast_tokenizer"))
 
     def env(self, task: str):
         from tokensteer_sim.env import SimEnv
@@ -127,7 +129,7 @@ class Runner:
         step = 0
         success = False
         while step < cfg.max_steps:
-            steering = steer is not None and step / 15.0 < cfg.steer_s
+            steering = steer is not None and step / CONTROL_HZ < cfg.steer_s
             ids = self.steering_ids(steer, env) if steering else []
             r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
                        w=cfg.w if steering else 0, sampling=sampling.for_chunk(chunks), max_len=120,
@@ -242,7 +244,7 @@ def summarise(rows: list[dict]) -> dict:
     steps = sum(r["steps"] for r in rows)
     wall = sum(r["wall_s"] for r in rows)
     out["latency"] = {"decode_ms_median": float(np.median(ms)), "decode_ms_p90": float(np.percentile(ms, 90)),
-                      "decodes": int(ms.size), "real_time_factor": (steps / 15.0) / max(wall, 1e-9),
+                      "decodes": int(ms.size), "real_time_factor": (steps / CONTROL_HZ) / max(wall, 1e-9),
                       "tokens_mean": float(np.mean(np.concatenate([r["tokens"] for r in rows]))) if rows else 0.0}
     return out
 
