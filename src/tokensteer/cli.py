@@ -129,6 +129,8 @@ def collect(
     block_bowl: Annotated[int, typer.Option(help="Successful block_bowl episodes (expert picks a random block).")] = 250,
     language_blocks: Annotated[int, typer.Option(help="Successful language_blocks episodes.")] = 200,
     scattered_blocks: Annotated[int, typer.Option(help="Successful scattered_blocks episodes.")] = 50,
+    drawer: Annotated[int, typer.Option(help="Successful drawer episodes (banana into the drawer, then close it).")] = 0,
+    sponge_swap: Annotated[int, typer.Option(help="Successful sponge_swap episodes (three moves).")] = 0,
     image_size: Annotated[int, typer.Option(help="Square resolution of both cameras.")] = 64,
     workers: Annotated[int, typer.Option(help="Parallel sim processes.")] = 1,
     minutes: Annotated[Optional[float], typer.Option(help="Stop cleanly after this many minutes.")] = None,
@@ -138,7 +140,8 @@ def collect(
     """Record scripted-expert demonstrations (perturbed, relabelled) as a LeRobotDataset."""
     from .embedded.collect import CollectConfig, collect as run_collect
 
-    counts = {"block_bowl": block_bowl, "language_blocks": language_blocks, "scattered_blocks": scattered_blocks}
+    counts = {"block_bowl": block_bowl, "language_blocks": language_blocks, "scattered_blocks": scattered_blocks,
+              "drawer": drawer, "sponge_swap": sponge_swap}
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
                         workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
                         push_prob=push_prob)

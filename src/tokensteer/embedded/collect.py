@@ -56,7 +56,8 @@ class CollectConfig:
     """Uniform range of the push's tool speed (m/s)."""
     push_s: tuple[float, float] = (0.2, 1.1)
     """Uniform range of the push's duration (s)."""
-    max_steps: int = 400
+    max_steps: int | None = None
+    """Step limit of an episode (default: the task's own)."""
     workers: int = 1
     time_budget_s: float | None = None
     """Stop cleanly (dataset finalised) after this many seconds, whatever has been kept."""
@@ -133,7 +134,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     noise = np.zeros(7)
     k = np.sqrt(1 - cfg.noise_corr**2)
     ok = False
-    for step in range(cfg.max_steps):
+    for step in range(cfg.max_steps or env.task.max_steps):
         a = np.asarray(expert.act(env.physics), dtype=np.float64)
         noise = cfg.noise_corr * noise + k * sigma * rng.standard_normal(7)
         executed = a.copy()

@@ -140,6 +140,10 @@ def pick_and_place(
 ) -> list[Waypoint]:
     """Waypoints of one pick-and-place: above, down, close, lift, carry, down, open, up.
 
+    The approach is level first: the tool travels to above the object at its current height (or
+    at `carry_z` if it is lower), then descends. That is how DROID's teleoperators move and what a
+    steering chunk looks like (a level velocity), so a policy trained on these demonstrations can
+    complete steering tokens toward any object instead of starting with a common descent.
     With `held`, a lift that ends without the object in the fingers goes back and tries again.
     """
 
@@ -151,7 +155,7 @@ def pick_and_place(
     def remember(p: Physics) -> np.ndarray:
         pick_xy["xy"] = obj_pos(p)[:2].copy()
         pick_xy["yaw"] = obj_yaw(p)
-        return np.array([*pick_xy["xy"], carry_z])
+        return np.array([*pick_xy["xy"], max(carry_z, float(p.tool_pos[2]))])
 
     yaw_at_pick = lambda p: pick_xy.get("yaw", obj_yaw(p))
     drop_yaw = place_yaw or yaw_at_pick
