@@ -95,3 +95,44 @@ def test_approach_push_moves_the_tool_toward_the_experts_block():
     assert _approach_push(env, block, np.random.default_rng(0), CollectConfig(root="unused")) is None
     with pytest.raises(ValueError):
         CollectConfig(root="unused", push_speed=(0.5, 0.1))
+
+
+def test_expert_demonstrations_approach_level_first():
+    """The expert's first third of a second toward any block is a level transit (what a steering chunk looks like)."""
+    from tokensteer.embedded.diagnose import expert_first_chunk
+    from tokensteer_sim.env import SimEnv
+    from tokensteer_sim.tasks.blocks import DIRECTIONS
+
+    with SimEnv("block_bowl", render=False) as env:
+        for direction in DIRECTIONS:
+            start = env.reset(3) and env.physics.tool_pos
+            chunk = expert_first_chunk(env, 3, direction, 5)
+            env.reset(3)
+            for a in chunk:
+                env.step(a)
+            moved = env.physics.tool_pos - start
+            to_block = env.physics.data.body(env.task.block_in[direction]).xpos[:2] - start[:2]
+            assert moved[:2] @ to_block / (np.linalg.norm(moved[:2]) * np.linalg.norm(to_block)) > 0.95
+            assert abs(moved[2]) < 0.25 * np.linalg.norm(moved[:2]), (direction, moved)
+
+
+def test_coupling_counts_a_chunk_toward_the_block_and_not_a_descent():
+    from tokensteer.embedded.diagnose import chunk_displacement, moves_toward, summarise
+    from tokensteer_kinematics.model import default_model
+    from tokensteer_proto import robot
+
+    to_left = np.array([0.0, 0.15])
+    assert moves_toward(np.array([0.01, 0.10, -0.05]), to_left)
+    assert not moves_toward(np.array([0.0, 0.05, -0.2]), to_left)      # mostly down
+    assert not moves_toward(np.array([0.08, 0.05, 0.0]), to_left)      # 58 degrees off
+    # joint 1 (base yaw) positive turns the tool to the robot's left (+y) at home
+    qd = np.zeros((10, 8))
+    qd[:, 0] = 0.3
+    d = chunk_displacement(robot.HOME_Q, qd)
+    assert d[1] > 0.05 and moves_toward(d, to_left)
+    assert np.allclose(chunk_displacement(robot.HOME_Q, np.zeros((10, 8))), 0.0)
+    assert default_model() is default_model()
+    rows = [{"kind": "coupling", "direction": "left", "demo": {"toward": True}, "steer": {"toward": False}},
+            {"kind": "commitment", "direction": "left", "distance": 0.08, "picked_direction": "left"},
+            {"kind": "commitment", "direction": "left", "distance": 0.08, "picked_direction": "back"}]
+    assert summarise(rows) == {"left": {"commitment_8cm": 0.5, "coupling_demo": 1.0, "coupling_steer": 0.0}}

@@ -215,6 +215,30 @@ def eval_(
 
 
 @app.command()
+def diagnose(
+    checkpoint: Annotated[Optional[Path], typer.Option(help="Trained policy directory; default: the embedded policy.")] = None,
+    coupling_seeds: Annotated[int, typer.Option(help="Start states per direction for the coupling test (0: skip).")] = 10,
+    commitment_seeds: Annotated[int, typer.Option(help="Episodes per direction and distance for the commitment test (0: skip).")] = 5,
+    distances: Annotated[str, typer.Option(help="Comma-separated scripted displacements (m) for the commitment test.")] = "0.04,0.08,0.12",
+    w: Annotated[int, typer.Option(help="Tokens forced in the coupling test.")] = 2,
+    magnitude: Annotated[float, typer.Option(help="Steering speed (m/s).")] = 1.0,
+    execute: Annotated[int, typer.Option(help="Actions executed per chunk (commitment episodes).")] = 4,
+    workers: Annotated[int, typer.Option(help="Parallel processes.")] = 1,
+    out: Annotated[Optional[Path], typer.Option(help="Directory for diagnose.json and rows.jsonl.")] = None,
+) -> None:
+    """Coupling and commitment: two quick diagnostics that predict steered SIR (see docs/embedded-policy.md)."""
+    from tokensteer_policy.settings import EMBEDDED_DIR
+
+    from .embedded.diagnose import DiagnoseConfig, diagnose as run_diagnose
+
+    cfg = DiagnoseConfig(checkpoint=checkpoint or EMBEDDED_DIR, coupling_seeds=coupling_seeds,
+                         commitment_seeds=commitment_seeds,
+                         distances=tuple(float(d) for d in distances.split(",") if d.strip()), w=w,
+                         magnitude=magnitude, execute=execute, workers=workers, out=out)
+    typer.echo(json.dumps(run_diagnose(cfg, report=typer.echo)["results"], indent=2))
+
+
+@app.command()
 def demo(
     direction: Annotated[str, typer.Option(help="Block to steer toward: left, right, forward or back.")] = "forward",
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,

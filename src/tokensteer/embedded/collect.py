@@ -170,8 +170,8 @@ def _chosen_block(env) -> str | None:
 
 
 @dataclass
-class _Push:
-    """A horizontal tool velocity toward a block for the first `steps` steps, orientation held."""
+class LevelPush:
+    """A level tool velocity along `direction` (x-y, unit) for `steps` steps, orientation held."""
 
     env: object
     direction: np.ndarray
@@ -180,6 +180,15 @@ class _Push:
     rotation: np.ndarray
     controller: object
     """A `tokensteer_sim.experts.CartesianController`."""
+
+    @classmethod
+    def toward(cls, env, block: str, speed: float, steps: int) -> "LevelPush":
+        """A push from the tool's current position toward `block`'s x-y."""
+        from tokensteer_sim.experts import CartesianController
+
+        to_block = env.physics.data.body(block).xpos[:2] - env.physics.tool_pos[:2]
+        direction = to_block / max(np.linalg.norm(to_block), 1e-9)
+        return cls(env, direction, speed, steps, env.physics.tool_mat.copy(), CartesianController())
 
     def __call__(self) -> np.ndarray:
         physics = self.env.physics
@@ -190,16 +199,12 @@ class _Push:
         return {"direction": [round(float(x), 3) for x in self.direction], "speed": round(self.speed, 3), "steps": self.steps}
 
 
-def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> _Push | None:
+def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> LevelPush | None:
     if block is None or rng.random() >= cfg.push_prob:
         return None
-    to_block = env.physics.data.body(block).xpos[:2] - env.physics.tool_pos[:2]
-    direction = to_block / max(np.linalg.norm(to_block), 1e-9)
     speed = float(rng.uniform(*cfg.push_speed))
     steps = int(round(rng.uniform(*cfg.push_s) * FPS))
-    from tokensteer_sim.experts import CartesianController
-
-    return _Push(env, direction, speed, steps, env.physics.tool_mat.copy(), CartesianController())
+    return LevelPush.toward(env, block, speed, steps)
 
 
 def features(size: int) -> dict:

@@ -16,7 +16,7 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -113,7 +113,10 @@ class Runner:
                                   float(env.physics.gripper_cmd), self.steer_spec)
         return encode_chunk(chunk, self.steer_spec).tolist()
 
-    def episode(self, task: str, seed: int, instruction: str | None = None, steer: str | None = None) -> dict[str, Any]:
+    def episode(self, task: str, seed: int, instruction: str | None = None, steer: str | None = None,
+                prelude: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+        """One closed-loop episode; `prelude(env) -> frame`, if given, moves the robot after the reset
+        (e.g. a scripted displacement) and the policy takes over from the frame it returns."""
         from tokensteer_policy.decoder import GREEDY, Sampling, decode
 
         cfg = self.cfg
@@ -123,6 +126,8 @@ class Runner:
                              chunks=cfg.sample_chunks) if cfg.sampling == "sample" else GREEDY)
         targets = _targets(env)
         rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in targets}
+        if prelude is not None:
+            frame = prelude(env)
         reached = False
         decode_ms, n_tokens, invalid, clipped, steered_tokens, chunks = [], [], Counter(), 0, 0, 0
         t0 = time.perf_counter()
