@@ -65,3 +65,18 @@ def test_block_bowl_expert_picks_the_requested_block() -> None:
             assert ok and env.info()["picked_direction"] == direction
         path = np.array(env.task.ee_path)
         assert path.shape[1] == 3 and len(path) > 10
+
+
+def test_pick_path_efficiency_is_measured_from_the_start_to_the_lift() -> None:
+    """The paper's MPE per trial: straight line over travelled tool path, start -> block lifted."""
+    with SimEnv("block_bowl", render=False) as env:
+        env.reset(4)
+        assert env.info()["pick_path_efficiency"] == 0.0  # nothing picked yet
+        ok, _ = run_expert(env, seed=4, direction="right")
+        info = env.info()
+        path = np.array(env.task.ee_path[: env.task.pick_step + 1])
+        travelled = np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))
+        assert ok and info["pick_path_efficiency"] == pytest.approx(np.linalg.norm(path[-1] - path[0]) / travelled)
+        # level transit then descent: an L-shaped approach, between a straight line and a detour
+        assert 0.45 < info["pick_path_efficiency"] < 0.9
+        assert info["pick_path_efficiency"] > info["path_efficiency"]  # the whole episode also carries to the bowl

@@ -175,7 +175,7 @@ class Runner:
             mode = "invalid_chunk"
         return {"task": task, "seed": seed, "instruction": env.instruction, "steer": steer, "success": success,
                 "mode": mode, "steps": step, "picked": picked, "picked_direction": _direction_of(env, picked),
-                "target": info.get("target"), "chunks": chunks, "invalid": dict(invalid), "clipped_actions": clipped,
+                "target": info.get("target"), "pick_path_efficiency": info.get("pick_path_efficiency"), "chunks": chunks, "invalid": dict(invalid), "clipped_actions": clipped,
                 "decode_ms": decode_ms, "tokens": n_tokens, "steered_tokens": steered_tokens, "wall_s": wall}
 
 
@@ -242,6 +242,9 @@ def summarise(rows: list[dict]) -> dict:
             g["SIR"] = sum(r["picked_direction"] == d for r in rs) / len(rs)
             g["steered_success"] = sum(r["success"] and r["picked_direction"] == d for r in rs) / len(rs)
             g["steered_token_fraction"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(sum(r["tokens"]) for r in rs))
+        efficiencies = [r["pick_path_efficiency"] for r in rs if r["success"] and r.get("pick_path_efficiency")]
+        if efficiencies:
+            g["MPE"] = float(np.mean(efficiencies))  # the paper's Table 1: mean over successful trials
         if rs[0]["task"] == "language_blocks":
             g["picked_target"] = sum(r["picked"] == r["target"] for r in rs) / len(rs)
         out[key] = g

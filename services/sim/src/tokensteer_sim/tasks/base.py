@@ -12,6 +12,16 @@ from ..errors import TaskError
 from ..physics import Physics
 
 
+def path_efficiency(path: list[np.ndarray]) -> tuple[float, float]:
+    """(travelled length, straight-line distance / travelled) of a tool path; (0, 0) if it never moved."""
+    if len(path) < 2:
+        return 0.0, 0.0
+    p = np.asarray(path)
+    travelled = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+    straight = float(np.linalg.norm(p[-1] - p[0]))
+    return travelled, (straight / travelled if travelled > 1e-9 else 0.0)
+
+
 class Task(ABC):
     """One task: builds its objects, places them per seed, and judges success from physics state.
 
@@ -73,13 +83,9 @@ class Task(ABC):
         return {}
 
     def path_metrics(self) -> dict[str, float]:
-        """End-effector path length and the paper's path efficiency: |end - start| / travelled."""
-        if len(self.ee_path) < 2:
-            return {"path_length": 0.0, "path_efficiency": 0.0}
-        path = np.asarray(self.ee_path)
-        travelled = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
-        straight = float(np.linalg.norm(path[-1] - path[0]))
-        return {"path_length": travelled, "path_efficiency": straight / travelled if travelled > 1e-9 else 0.0}
+        """End-effector path length and the paper's path efficiency (its appendix): |end - start| / travelled."""
+        length, efficiency = path_efficiency(self.ee_path)
+        return {"path_length": length, "path_efficiency": efficiency}
 
     def summary(self) -> dict[str, Any]:
         """`info()` plus the path metrics."""

@@ -11,7 +11,7 @@ from ..errors import TaskError
 from ..experts import WaypointExpert, grasp_yaw, pick_and_place
 from ..objects import COLOURS, bowl, free_box
 from ..physics import Physics
-from .base import Expert, Task, register
+from .base import Expert, Task, path_efficiency, register
 
 CUBE = (0.0225, 0.0225, 0.0225)
 BAR = (0.045, 0.02, 0.02)
@@ -42,6 +42,8 @@ class _BlockTask(Task):
     def __init__(self) -> None:
         super().__init__()
         self.picked: str | None = None
+        self.pick_step: int | None = None
+        """Index into `ee_path` of the step the block was picked."""
         self.rest_z: dict[str, float] = {}
 
     def build(self, spec: mujoco.MjSpec) -> None:
@@ -56,6 +58,7 @@ class _BlockTask(Task):
 
     def reset(self, physics: Physics, rng: np.random.Generator, instruction: str | None = None) -> None:
         self.picked = None
+        self.pick_step = None
         super().reset(physics, rng, instruction)
         self.rest_z = {n: float(body_pos(physics, n)[2]) for n in self.blocks}
 
@@ -65,6 +68,7 @@ class _BlockTask(Task):
             for n in self.blocks:
                 if body_pos(physics, n)[2] > self.rest_z.get(n, 0.0) + 0.03 and physics.grasped(self.geoms[n]):
                     self.picked = n
+                    self.pick_step = len(self.ee_path) - 1
                     break
 
     def in_bowl(self, physics: Physics, name: str) -> bool:
@@ -106,6 +110,13 @@ class _BlockTask(Task):
 
     def info(self) -> dict[str, Any]:
         return {"picked": self.picked}
+
+    def path_metrics(self) -> dict[str, float]:
+        """Adds `pick_path_efficiency`: the paper's Table 1 MPE per trial, straight line over travelled
+        tool path from the start to the moment a block is lifted (0 when none was)."""
+        pick = self.pick_step
+        _, to_pick = path_efficiency(self.ee_path[: pick + 1]) if pick is not None else (0.0, 0.0)
+        return {**super().path_metrics(), "pick_path_efficiency": to_pick}
 
 
 @register
