@@ -38,7 +38,7 @@ class CollectConfig:
 
     root: Path
     """Dataset directory (must not exist yet)."""
-    episodes: dict[str, int] = field(default_factory=lambda: {"block_bowl": 600, "language_blocks": 600, "scattered_blocks": 200})
+    episodes: dict[str, int] = field(default_factory=lambda: {"block_bowl": 250, "language_blocks": 200, "scattered_blocks": 50})
     """Successful episodes per task."""
     image_size: int = 64
     """Square camera resolution (both cameras)."""

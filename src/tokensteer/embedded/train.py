@@ -20,6 +20,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,7 @@ class TrainConfig:
     out: Path
     """Run directory (resumes when it holds `last.pt`)."""
     seed: int = 0
-    steps: int = 12_000
+    steps: int = 8000
     batch_size: int = 32
     lr: float = 1e-3
     weight_decay: float = 0.01
@@ -52,7 +53,7 @@ class TrainConfig:
     fast_scale: float = 10.0
     width: int = 128
     depth: int = 4
-    mlp_dim: int = 384
+    mlp_dim: int = 256
     num_heads: int = 4
     head_dim: int = 32
     vocab_size: int = 1024
@@ -244,61 +245,108 @@ def plot(history: History, path: Path) -> None:
     plt.close(fig)
 
 
-def train(cfg: TrainConfig, report=print) -> dict:
-    """Train (or resume) and return a summary."""
+@dataclass
+class Stopwatch:
+    """Wall time spent training, summed over invocations (kept in the history)."""
+
+    mark: float = field(default_factory=time.perf_counter)
+
+    def lap(self, history: History) -> float:
+        now = time.perf_counter()
+        history.wall_s += now - self.mark
+        self.mark = now
+        return history.wall_s
+
+
+@dataclass
+class Run:
+    """Everything a training run needs, however it started (fresh, warm, or resumed)."""
+
+    policy: Any
+    arch: Any
+    batcher: Batcher
+    val_batches: list
+    opt: Any
+    sched: Any
+    history: History
+    step: int
+    rng: np.random.Generator
+    frames: int
+    fast_tokens_mean: float
+    clock: Stopwatch = field(default_factory=Stopwatch)
+
+
+def _write_config(cfg: TrainConfig, out: Path, resume: bool) -> None:
+    """Record the run's config; a resume must keep what shapes the data, model and split."""
+    if resume:
+        saved = json.loads((out / "config.json").read_text())
+        for key in ("data", "seed", "fast_vocab", "width", "depth", "patch_size", "vocab_size"):
+            if str(saved[key]) != str(getattr(cfg, key)):
+                raise ValueError(f"{out} was started with {key}={saved[key]}, not {getattr(cfg, key)}")
+    else:
+        (out / "config.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}, indent=2))
+
+
+def _copy_policy_files(init: Path, out: Path) -> None:
+    """Warm start: the run uses the initial policy's tokenizers and statistics unchanged."""
+    from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR
+
+    for d in (TEXT_TOKENIZER_DIR, FAST_TOKENIZER_DIR):
+        shutil.rmtree(out / d, ignore_errors=True)
+        shutil.copytree(init / d, out / d)
+    shutil.copy(init / "checkpoint" / STATS_FILE, out / "stats.json")
+
+
+def _fresh_stats(demos) -> dict:
+    from .data import quantile_stats
+
+    stats = {"action": quantile_stats(demos.action), "observation.state": quantile_stats(demos.state)}
+    stats["action"]["q01"][-1], stats["action"]["q99"][-1] = 0.0, 1.0  # gripper: open/closed exactly +-1
+    return stats
+
+
+def _load_policy_files(cfg: TrainConfig, out: Path, image_size: int, warm_from: Path | None, report):
+    """(policy, arch, fast) from the run's own tokenizer files; warm start loads the initial weights."""
+    from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, TEXT_TOKENIZER_DIR
+    from tokensteer_proto.fast import FastTokenizer
+
+    fast = FastTokenizer.load(out / FAST_TOKENIZER_DIR)
+    arch = cfg.arch(image_size)
+    policy = _policy(arch, out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, cfg.seed)
+    if warm_from is not None:
+        from tokensteer_policy.lerobot_backend import load_policy
+
+        init_policy = load_policy(warm_from / "checkpoint", out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, device="cpu")
+        policy.load_state_dict(init_policy.state_dict(), strict=True)
+        report(f"[train] warm start from {warm_from}")
+    return policy, arch, fast
+
+
+def prepare(cfg: TrainConfig, report=print) -> Run:
+    """Load the data and build the run: fresh (fit stats + FAST, random weights), warm (reuse an
+    initial policy's tokenizers, stats and weights) or resumed (everything from `last.pt`)."""
     import torch
-    from tqdm import tqdm
     from tokensteer_policy.lerobot_backend import Pi0FastModel
     from tokensteer_proto.messages import NormStats
     from tokensteer_proto.normalize import Normalizer
 
-    from .data import load_demos, quantile_stats
+    from .data import load_demos
 
-    torch.set_num_threads(cfg.threads)
-    t_start = time.perf_counter()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    last = out / "last.pt"
-    resume = last.is_file()
-    if resume:
-        saved_cfg = json.loads((out / "config.json").read_text())
-        for key in ("data", "seed", "fast_vocab", "width", "depth", "patch_size", "vocab_size"):
-            if str(saved_cfg[key]) != str(getattr(cfg, key)):
-                raise ValueError(f"{out} was started with {key}={saved_cfg[key]}, not {getattr(cfg, key)}")
-    else:
-        (out / "config.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}, indent=2))
-
+    resume = (out / "last.pt").is_file()
+    warm = not resume and cfg.init_from is not None
+    _write_config(cfg, out, resume)
     demos = load_demos(cfg.data)
     chunks = demos.chunks(HORIZON)
-    if not resume and cfg.init_from is not None:
-        from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR
-
-        init = Path(cfg.init_from)
-        for d in (TEXT_TOKENIZER_DIR, FAST_TOKENIZER_DIR):
-            shutil.rmtree(out / d, ignore_errors=True)
-            shutil.copytree(init / d, out / d)
-        shutil.copy(init / "checkpoint" / STATS_FILE, out / "stats.json")
-    if resume or cfg.init_from is not None:
-        stats = json.loads((out / "stats.json").read_text())
-    else:
-        stats = {"action": quantile_stats(demos.action), "observation.state": quantile_stats(demos.state)}
-        stats["action"]["q01"][-1], stats["action"]["q99"][-1] = 0.0, 1.0  # gripper: open/closed exactly +-1
+    if warm:
+        _copy_policy_files(Path(cfg.init_from), out)
+    stats = json.loads((out / "stats.json").read_text()) if resume or warm else _fresh_stats(demos)
     norm = Normalizer("quantile", NormStats(q01=np.array(stats["action"]["q01"]), q99=np.array(stats["action"]["q99"])), ACTION_DIM)
     norm_chunks = norm.normalize(chunks)
     image_size = demos.exterior.shape[1]
-    if resume or cfg.init_from is not None:
-        from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, TEXT_TOKENIZER_DIR
-        from tokensteer_proto.fast import FastTokenizer
-
-        fast = FastTokenizer.load(out / FAST_TOKENIZER_DIR)
-        arch = cfg.arch(image_size)
-        policy = _policy(arch, out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, cfg.seed)
-        if not resume:
-            from tokensteer_policy.lerobot_backend import load_policy
-
-            init_policy = load_policy(Path(cfg.init_from) / "checkpoint", out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, device="cpu")
-            policy.load_state_dict(init_policy.state_dict(), strict=True)
-            report(f"[train] warm start from {cfg.init_from}")
+    if resume or warm:
+        policy, arch, fast = _load_policy_files(cfg, out, image_size, Path(cfg.init_from) if warm else None, report)
     else:
         policy, arch, fast = build_policy_files(cfg, out, norm_chunks, stats, image_size)
     st = stats["observation.state"]
@@ -318,77 +366,153 @@ def train(cfg: TrainConfig, report=print) -> dict:
 
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / cfg.warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / cfg.steps))))
-    hist = History()
-    step = 0
+    run = Run(policy, arch, batcher, val_batches, opt, sched, History(), 0, rng, len(demos), float(enc.n_fast.mean()))
     if resume:
-        ck = torch.load(last, weights_only=False)
+        ck = torch.load(out / "last.pt", weights_only=False)
         policy.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
-        hist = History(**ck["history"])
-        step = ck["step"]
+        run.history, run.step = History(**ck["history"]), ck["step"]
         rng.bit_generator.state = ck["rng"]
         torch.set_rng_state(ck["torch_rng"])
-        report(f"[train] resumed at step {step} (best val {hist.best_val:.4f} @ {hist.best_step})")
+        report(f"[train] resumed at step {run.step} (best val {run.history.best_val:.4f} @ {run.history.best_step})")
+    return run
 
-    def evaluate() -> float:
-        policy.eval()
-        with torch.no_grad():
-            v = float(np.mean([loss_of(policy, b).item() for b in val_batches]))
-        policy.train()
-        return v
 
-    def save_state() -> None:
-        hist.wall_s += time.perf_counter() - t_mark[0]
-        t_mark[0] = time.perf_counter()
+# ----- callbacks: each sees every validation and may end the run (with a reason) ---------------
+class Callback:
+    """Called after each validation (`history` already holds it); returns a stop reason or None."""
+
+    def on_validation(self, run: Run, improved: bool) -> str | None:
+        return None
+
+
+@dataclass
+class BestCheckpoint(Callback):
+    """Writes `out/best` in the loadable layout whenever validation improves."""
+
+    out: Path
+
+    def on_validation(self, run: Run, improved: bool) -> str | None:
+        if improved:
+            save_checkpoint(run.policy, run.arch, self.out, self.out / "best")
+        return None
+
+
+@dataclass
+class EarlyStopping(Callback):
+    patience: int
+    """Validations without a new best."""
+
+    def on_validation(self, run: Run, improved: bool) -> str | None:
+        return "early_stopping" if run.history.since_best >= self.patience else None
+
+
+@dataclass
+class TimeBudget(Callback):
+    seconds: float | None
+    started: float = field(default_factory=time.perf_counter)
+
+    def on_validation(self, run: Run, improved: bool) -> str | None:
+        over = self.seconds is not None and time.perf_counter() - self.started > self.seconds
+        return "time_budget" if over else None
+
+
+@dataclass
+class SaveState(Callback):
+    """`last.pt` (resumable: model, optimiser, scheduler, RNG, history), history.json, loss.png."""
+
+    out: Path
+
+    def on_validation(self, run: Run, improved: bool) -> str | None:
+        self.save(run)
+        return None
+
+    def save(self, run: Run) -> None:
+        import torch
+
+        run.clock.lap(run.history)
+        last = self.out / "last.pt"
         tmp = last.with_suffix(".tmp")
-        torch.save({"model": policy.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
-                    "history": asdict(hist), "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, tmp)
+        torch.save({"model": run.policy.state_dict(), "opt": run.opt.state_dict(), "sched": run.sched.state_dict(),
+                    "step": run.step, "history": asdict(run.history), "rng": run.rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(last)
-        (out / "history.json").write_text(json.dumps(asdict(hist), indent=2))
-        if hist.step:
-            plot(hist, out / "loss.png")
+        (self.out / "history.json").write_text(json.dumps(asdict(run.history), indent=2))
+        if run.history.step:
+            plot(run.history, self.out / "loss.png")
 
-    t_mark = [time.perf_counter()]
-    policy.train()
+
+def validation_loss(run: Run) -> float:
+    import torch
+
+    run.policy.eval()
+    with torch.no_grad():
+        v = float(np.mean([loss_of(run.policy, b).item() for b in run.val_batches]))
+    run.policy.train()
+    return v
+
+
+def fit(run: Run, steps: int, eval_every: int, batch_size: int, callbacks: list[Callback], report=print) -> str:
+    """AdamW steps on random batches, validating every `eval_every`; returns why it stopped."""
+    import torch
+    from tqdm import tqdm
+
+    hist = run.history
+    run.policy.train()
     running: list[float] = []
-    stopped = "steps"
-    bar = tqdm(total=cfg.steps, initial=step, desc="train", mininterval=10, dynamic_ncols=False, ncols=100)
-    while step < cfg.steps:
-        loss = loss_of(policy, batcher.sample(cfg.batch_size))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        opt.step()
-        sched.step()
-        step += 1
-        running.append(loss.item())
-        bar.update(1)
-        if step % cfg.eval_every == 0 or step == cfg.steps:
-            v = evaluate()
-            hist.step.append(step)
+    bar = tqdm(total=steps, initial=run.step, desc="train", mininterval=10, dynamic_ncols=False, ncols=100)
+    try:
+        while run.step < steps:
+            loss = loss_of(run.policy, run.batcher.sample(batch_size))
+            run.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(run.policy.parameters(), 1.0)
+            run.opt.step()
+            run.sched.step()
+            run.step += 1
+            running.append(loss.item())
+            bar.update(1)
+            if run.step % eval_every and run.step != steps:
+                continue
+            v = validation_loss(run)
+            hist.step.append(run.step)
             hist.train.append(float(np.mean(running)))
             hist.val.append(v)
             running = []
-            if v < hist.best_val:
-                hist.best_val, hist.best_step, hist.since_best = v, step, 0
-                save_checkpoint(policy, arch, out, out / "best")
+            improved = v < hist.best_val
+            if improved:
+                hist.best_val, hist.best_step, hist.since_best = v, run.step, 0
             else:
                 hist.since_best += 1
             bar.set_postfix(train=f"{hist.train[-1]:.3f}", val=f"{v:.3f}", best=f"{hist.best_val:.3f}")
-            report(f"[train] step {step} train {hist.train[-1]:.4f} val {v:.4f} best {hist.best_val:.4f} @ {hist.best_step} "
-                   f"({hist.wall_s + time.perf_counter() - t_mark[0]:.0f} s)")
-            save_state()
-            if hist.since_best >= cfg.patience:
-                stopped = "early_stopping"
-                break
-            if cfg.time_budget_s is not None and time.perf_counter() - t_start > cfg.time_budget_s:
-                stopped = "time_budget"
-                break
-    bar.close()
-    save_state()
-    summary = {"stopped": stopped, "step": step, "best_val": hist.best_val, "best_step": hist.best_step,
-               "train_wall_s": round(hist.wall_s, 1), "frames": len(demos), "parameters": n_params,
-               "fast_tokens_mean": float(enc.n_fast.mean()), "checkpoint": str(out / "best")}
+            report(f"[train] step {run.step} train {hist.train[-1]:.4f} val {v:.4f} best {hist.best_val:.4f} @ {hist.best_step} "
+                   f"({run.clock.lap(hist):.0f} s)")
+            reasons = [c.on_validation(run, improved) for c in callbacks]
+            stop = next((r for r in reasons if r), None)
+            if stop:
+                return stop
+        return "steps"
+    finally:
+        bar.close()
+
+
+def train(cfg: TrainConfig, report=print) -> dict:
+    """Train (or resume) and return a summary; everything is saved and resumable at each validation."""
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    budget = TimeBudget(cfg.time_budget_s)
+    out = Path(cfg.out)
+    run = prepare(cfg, report)
+    saver = SaveState(out)
+    stopped = fit(run, cfg.steps, cfg.eval_every, cfg.batch_size,
+                  [BestCheckpoint(out), saver, EarlyStopping(cfg.patience), budget], report)
+    saver.save(run)
+    hist = run.history
+    summary = {"stopped": stopped, "step": run.step, "best_val": hist.best_val, "best_step": hist.best_step,
+               "train_wall_s": round(hist.wall_s, 1), "frames": run.frames,
+               "parameters": sum(p.numel() for p in run.policy.parameters()),
+               "fast_tokens_mean": run.fast_tokens_mean, "checkpoint": str(out / "best")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
