@@ -1,10 +1,12 @@
 """Fuzz the decoder: random and mutated payloads either decode to a valid message or raise DecodeError.
 
-Four hypothesis strategies x 2,500 examples = 10,000 payloads; the last test checks the count.
+Four hypothesis strategies x 2,500 examples = 10,000 payloads; each test checks that its own
+2,500 ran (no test depends on another having run first).
 """
 
 import msgpack
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -17,6 +19,7 @@ EXAMPLES = 2_500
 SAMPLES = sample_messages()
 ENCODED = [codec.encode(m) for m in SAMPLES]
 SEEN = {"payloads": 0, "accepted": 0}
+"""Payloads checked so far in this process (each test looks at its own increment)."""
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 
 leaves = st.one_of(
@@ -41,13 +44,13 @@ def _check(payload: bytes, model) -> None:
 
 @FUZZ
 @given(st.binary(max_size=2048), st.sampled_from(MESSAGE_TYPES))
-def test_random_bytes(payload, model):
+def _fuzz_random_bytes(payload, model):
     _check(payload, model)
 
 
 @FUZZ
 @given(st.sampled_from(range(len(ENCODED))), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), min_size=1, max_size=8), st.integers(0, 3))
-def test_mutated_bytes(index, edits, cut):
+def _fuzz_mutated_bytes(index, edits, cut):
     data = bytearray(ENCODED[index])
     for pos, byte in edits:
         data[pos % len(data)] = byte
@@ -58,7 +61,7 @@ def test_mutated_bytes(index, edits, cut):
 
 @FUZZ
 @given(st.sampled_from(range(len(SAMPLES))), st.data())
-def test_mutated_fields(index, data):
+def _fuzz_mutated_fields(index, data):
     env = msgpack.unpackb(ENCODED[index], raw=False)
     body = env["m"]
     field = data.draw(st.sampled_from(sorted(body)))
@@ -70,11 +73,18 @@ def test_mutated_fields(index, data):
 
 @FUZZ
 @given(st.sampled_from(MESSAGE_TYPES), trees)
-def test_random_structures(model, body):
+def _fuzz_random_structures(model, body):
     _check(msgpack.packb({"t": model.TYPE, "m": body}, use_bin_type=True), model)
 
 
-def test_fuzz_count():
-    """Runs after the fuzz tests in this module (pytest keeps file order)."""
-    assert SEEN["payloads"] >= 4 * EXAMPLES >= 10_000, SEEN
-    print(f"fuzzed {SEEN['payloads']} payloads, accepted {SEEN['accepted']}")
+def _payloads_checked(fuzz) -> int:
+    before = SEEN["payloads"]
+    fuzz()
+    return SEEN["payloads"] - before
+
+
+@pytest.mark.parametrize("fuzz", [_fuzz_random_bytes, _fuzz_mutated_bytes, _fuzz_mutated_fields, _fuzz_random_structures],
+                         ids=lambda f: f.__name__.removeprefix("_fuzz_"))
+def test_fuzzed_payloads_decode_or_raise_decode_error(fuzz):
+    """Together 4 x 2,500 = 10,000 payloads, each either a valid message or a DecodeError."""
+    assert _payloads_checked(fuzz) >= EXAMPLES

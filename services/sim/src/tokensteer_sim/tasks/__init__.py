@@ -1,11 +1,7 @@
 """Task registry. Importing this package registers the built-in tasks."""
 
-from . import blocks  # noqa: F401  (registers block_bowl, language_blocks, scattered_blocks)
+# a task module that fails to import is an error here, never a task that silently disappears
+from . import blocks, drawer, sponge_swap  # noqa: F401  (each registers its tasks)
 from .base import Expert, Task, make_task, register, task_names
-
-try:
-    from . import drawer, sponge_swap  # noqa: F401
-except ImportError:  # pragma: no cover - during development only
-    pass
 
 __all__ = ["Expert", "Task", "make_task", "register", "task_names"]
