@@ -187,7 +187,7 @@ def eval_(
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks for autonomous runs.")] = "block_bowl,language_blocks,scattered_blocks",
     language_seeds: Annotated[Optional[int], typer.Option(help="Seeds per language_blocks instruction.")] = None,
     execute: Annotated[int, typer.Option(help="Actions executed per chunk.")] = 4,
-    max_steps: Annotated[int, typer.Option(help="Control steps per episode.")] = 300,
+    max_steps: Annotated[Optional[int], typer.Option(help="Control steps per episode (default: the task's own limit, 600 for block tasks).")] = None,
     grammar: Annotated[bool, typer.Option(help="Grammar-constrained decoding.")] = True,
     sample: Annotated[bool, typer.Option(help="Sample free tokens (else greedy); see --sample-first/--sample-chunks.")] = False,
     temperature: Annotated[float, typer.Option(help="Sampling temperature.")] = 1.0,

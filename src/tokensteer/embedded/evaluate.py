@@ -40,7 +40,8 @@ class EvalConfig:
     """Seeds per language_blocks instruction (default: seeds // 4)."""
     execute: int = 4
     """Actions executed per chunk before re-querying (for run 3, 4 raised block_bowl success from 27.5 % to 67.5 %)."""
-    max_steps: int = 300
+    max_steps: int | None = None
+    """Control steps per episode (default: the task's own limit: 600 for the block tasks, as DROID; 900 drawer / sponge_swap)."""
     grammar: bool = True
     sampling: str = "greedy"
     temperature: float = 1.0
@@ -133,7 +134,8 @@ class Runner:
         t0 = time.perf_counter()
         step = 0
         success = False
-        while step < cfg.max_steps:
+        max_steps = cfg.max_steps or env.task.max_steps
+        while step < max_steps:
             steering = steer is not None and step / CONTROL_HZ < cfg.steer_s
             ids = self.steering_ids(steer, env) if steering else []
             r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
@@ -166,6 +168,8 @@ class Runner:
         holding = picked is not None and env.physics.grasped(env.task.geoms[picked])
         if success:
             mode = "success"
+        elif not targets:
+            mode = "incomplete"  # a staged task (drawer, sponge_swap): its progress says how far it got
         elif picked is None:
             lifted = any(env.physics.data.body(n).xpos[2] > rest_z[n] + 0.02 for n in targets)
             mode = "failed_grasp" if (reached or lifted) else "never_reached"
@@ -174,14 +178,15 @@ class Runner:
         if mode != "success" and sum(invalid.values()) > chunks // 2:
             mode = "invalid_chunk"
         return {"task": task, "seed": seed, "instruction": env.instruction, "steer": steer, "success": success,
-                "mode": mode, "steps": step, "picked": picked, "picked_direction": _direction_of(env, picked),
+                "mode": mode, "progress": env.progress(), "steps": step, "picked": picked, "picked_direction": _direction_of(env, picked),
                 "target": info.get("target"), "pick_path_efficiency": info.get("pick_path_efficiency"), "chunks": chunks, "invalid": dict(invalid), "clipped_actions": clipped,
                 "decode_ms": decode_ms, "tokens": n_tokens, "steered_tokens": steered_tokens, "wall_s": wall}
 
 
 def _targets(env) -> list[str]:
+    """The blocks a block task may pick (its named target, if any); none for other tasks."""
     target = env.info().get("target")
-    return [target] if target else list(env.task.blocks)
+    return [target] if target else list(getattr(env.task, "blocks", ()))
 
 
 def _near(env, targets: list[str]) -> bool:
@@ -232,6 +237,7 @@ def summarise(rows: list[dict]) -> dict:
     out = {}
     for key, rs in groups.items():
         g = {"episodes": len(rs), "success": sum(r["success"] for r in rs) / len(rs),
+             "progress": float(np.mean([r.get("progress", float(r["success"])) for r in rs])),
              "modes": dict(Counter(r["mode"] for r in rs)),
              "invalid_chunks": sum(sum(r["invalid"].values()) for r in rs), "chunks": sum(r["chunks"] for r in rs),
              "clipped_actions": sum(r["clipped_actions"] for r in rs)}
