@@ -136,3 +136,31 @@ def test_coupling_counts_a_chunk_toward_the_block_and_not_a_descent():
             {"kind": "commitment", "direction": "left", "distance": 0.08, "picked_direction": "left"},
             {"kind": "commitment", "direction": "left", "distance": 0.08, "picked_direction": "back"}]
     assert summarise(rows) == {"left": {"commitment_8cm": 0.5, "coupling_demo": 1.0, "coupling_steer": 0.0}}
+
+
+def test_collect_stops_cleanly_on_request_with_a_loadable_dataset(tmp_path):
+    """A stop (the CLI's SIGTERM / SIGINT) ends collection with the dataset finalised, not corrupt."""
+    import threading
+
+    from tokensteer.embedded.collect import EPISODES_FILE, CollectConfig, collect
+    from tokensteer.embedded.data import load_demos
+
+    stop = threading.Event()
+    root = tmp_path / "demos"
+    kept: list[str] = []
+
+    def stop_after_two_episodes():  # a person pressing Ctrl-C mid-run
+        side = root / EPISODES_FILE
+        while not stop.is_set():
+            if side.is_file() and len(side.read_text().splitlines()) >= 2:
+                stop.set()
+            stop.wait(0.05)
+
+    watcher = threading.Thread(target=stop_after_two_episodes, daemon=True)
+    watcher.start()
+    summary = collect(CollectConfig(root=root, episodes={"scattered_blocks": 50}, image_size=16), report=kept.append, stop=stop)
+    stop.set()
+    n = summary["episodes"]["scattered_blocks"]
+    assert "[collect] stopped on request" in kept and 2 <= n < 50
+    demos = load_demos(root)
+    assert len(set(demos.episode.tolist())) == n and len(demos.episodes) == n

@@ -145,7 +145,9 @@ def collect(
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
                         workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
                         push_prob=push_prob)
-    typer.echo(json.dumps(run_collect(cfg, report=typer.echo), indent=2))
+    stop = threading.Event()
+    on_stop_signals(stop.set)  # finalise the dataset with what was kept, instead of dying mid-write
+    typer.echo(json.dumps(run_collect(cfg, report=typer.echo, stop=stop), indent=2))
 
 
 @app.command()

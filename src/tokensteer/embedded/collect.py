@@ -15,6 +15,7 @@ trained on them continues toward whichever block it was pushed at instead of its
 from __future__ import annotations
 
 import json
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -236,8 +237,12 @@ class _Scheduler:
         return task, seed
 
 
-def collect(cfg: CollectConfig, report=print) -> dict:
-    """Record `cfg.episodes` successful episodes per task; returns a summary (counts, time)."""
+def collect(cfg: CollectConfig, report=print, stop: threading.Event | None = None) -> dict:
+    """Record `cfg.episodes` successful episodes per task; returns a summary (counts, time).
+
+    Setting `stop` (the CLI sets it on SIGTERM / SIGINT) ends the run cleanly after the episode in
+    hand: the dataset is finalised with what has been kept. To extend a dataset, record another one
+    with a new `seed_base` and train on both (`--data a,b`)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     t0 = time.perf_counter()
@@ -255,6 +260,9 @@ def collect(cfg: CollectConfig, report=print) -> dict:
         while sum(done.values()) < total:
             if cfg.time_budget_s is not None and time.perf_counter() - t0 > cfg.time_budget_s:
                 report(f"[collect] time budget of {cfg.time_budget_s:.0f} s reached")
+                break
+            if stop is not None and stop.is_set():
+                report("[collect] stopped on request")
                 break
             while len(pending) < max(1, 3 * cfg.workers):
                 job = sched.next_job(done)
