@@ -88,7 +88,7 @@ def test_malformed_query_gets_an_error_reply_and_the_service_lives(client, echo)
     keys_in, _ = echo
     wait_alive(client, keys_in.alive("echo"))
     replies = list(client.get(keys_in.policy_infer, payload=b"\x93garbage", timeout=5.0))
-    assert replies and replies[0].err is not None and "rejected" in replies[0].err.payload.to_string()
+    assert replies and replies[0].err is not None and replies[0].err.payload.to_string().startswith("DecodeError: ")
     obs = next(m for m in sample_messages() if isinstance(m, Observation))
     assert _ask(client, keys_in.policy_infer, obs, ActionChunk).valid
 

@@ -111,6 +111,13 @@ def test_ext_types_are_rejected():
         codec.decode(payload, DirectionIntent)
 
 
+@pytest.mark.parametrize("type_name", [["EpisodeEvent"], {"a": 1}, 7, None])
+def test_envelope_type_that_is_not_a_string_is_rejected(type_name):
+    """Found by the fuzz test: a list as the type name raised TypeError (unhashable), not DecodeError."""
+    with pytest.raises(DecodeError, match="envelope"):
+        codec.decode(msgpack.packb({"t": type_name, "m": {}}), DirectionIntent)
+
+
 def test_inconsistent_steering_tokens_are_rejected():
     env = _envelope(SAMPLES[4])
     env["m"]["horizon"] = 9

@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from tokensteer_proto import codec
 from tokensteer_proto.errors import IntentError
@@ -58,6 +59,63 @@ def test_handlers_rejections_and_errors_never_stop_the_service():
             counters = rec.counters.snapshot()
             assert counters["rejected"] == 1 and counters["errors"] == 1 and counters["refused"] >= 2
             assert peer.query(peer.keys.policy_spec, None, PolicySpec, timeout_s=2.0).horizon == 10
+
+
+class Failing(Service):
+    """Serves a spec whose handler fails in every way a handler can."""
+
+    name = "failing"
+
+    def setup(self) -> None:
+        self.serve(self.keys.policy_spec, None, self.spec)
+        self.serve(self.keys.policy_infer, DirectionIntent, lambda req: time.sleep(0.002) or req)
+        self.calls = 0
+
+    def spec(self) -> PolicySpec:
+        self.calls += 1
+        raise (RuntimeError("a bug in the handler") if self.calls % 2 else IntentError("refused on purpose"))
+
+
+def _connected(svc: Service, peer: Service) -> bool:
+    return _wait(lambda: any(True for _ in peer.session.liveliness().get(svc.keys.alive(svc.name), timeout=0.5)))
+
+
+def test_every_failed_query_gets_a_typed_error_reply():
+    ns = unique_namespace()
+    with Failing(peer_settings(ns, "a")) as svc:
+        with Service(peer_settings(ns, "b", listen=False, connect=svc.listen_locators())) as peer:
+            assert _connected(svc, peer)
+            with pytest.raises(QueryError, match="RuntimeError: a bug in the handler"):
+                peer.query(peer.keys.policy_spec, None, PolicySpec, timeout_s=2.0)
+            with pytest.raises(QueryError, match="IntentError: refused on purpose"):
+                peer.query(peer.keys.policy_spec, None, PolicySpec, timeout_s=2.0)
+            with pytest.raises(QueryError, match="DecodeError: .*takes no payload"):
+                peer.query(peer.keys.policy_spec, peer.message(DirectionIntent, active=False, source="x"), PolicySpec, timeout_s=2.0)
+            with pytest.raises(QueryError, match="DecodeError: .*needs a DirectionIntent"):
+                peer.query(peer.keys.policy_infer, None, DirectionIntent, timeout_s=2.0)
+            counters = svc.counters.snapshot()
+            assert counters["errors"] == 1 and counters["refused"] == 1 and counters["rejected"] == 2
+
+
+def test_a_query_flood_is_answered_busy_never_silently_dropped():
+    """More queries than the service queues: every one gets an answer, the excess BusyError at once."""
+    ns = unique_namespace()
+    with Failing(peer_settings(ns, "a")) as svc:
+        with Service(peer_settings(ns, "b", listen=False, connect=svc.listen_locators())) as peer:
+            assert _connected(svc, peer)
+            answers: list[str] = []
+            closed: list[int] = []
+            request = codec.encode(peer.message(DirectionIntent, active=False, source="flood"))
+            handler = zenoh.handlers.Callback(
+                lambda r: answers.append("ok" if r.ok is not None else r.err.payload.to_string()), lambda: closed.append(1))
+            n = 1000
+            for _ in range(n):
+                peer.session.get(peer.keys.policy_infer, handler, payload=request, timeout=60.0)
+            assert _wait(lambda: len(closed) == n, timeout=60.0)
+            busy = [a for a in answers if a != "ok"]
+            assert len(answers) == n  # nobody is left without an answer
+            assert busy and all(a.startswith("BusyError:") for a in busy)
+            assert svc.counters.snapshot()["busy"] == len(busy)
 
 
 def test_query_without_server_raises():

@@ -77,6 +77,15 @@ def _describe_exit(code: int | None) -> str:
     return f"exited with code {code}"
 
 
+def _last_line(log: Path) -> str:
+    """The last non-empty line a service wrote (its reason for exiting, when it gives one)."""
+    try:
+        lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return "(no log)"
+    return lines[-1][:500] if lines else "(empty log)"
+
+
 def client_settings(router: list[str]) -> ZenohSettings:
     return ZenohSettings(mode="client", connect=router)
 
@@ -176,7 +185,8 @@ class Launcher:
             self._drain_alive()
             for name, proc in self._procs.items():
                 if proc.poll() is not None:
-                    raise LaunchError(f"{name} {_describe_exit(proc.returncode)} before it was alive; see {self.log_dir / (name + '.log')}")
+                    log = self.log_dir / f"{name}.log"
+                    raise LaunchError(f"{name} {_describe_exit(proc.returncode)} before it was alive: {_last_line(log)} (log {log})")
             if time.monotonic() - started > self.startup_timeout_s:
                 raise LaunchError(f"not alive after {self.startup_timeout_s:.0f} s: {sorted(wanted - self.alive)}")
             time.sleep(0.05)

@@ -99,8 +99,9 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
         raise
     except Exception as exc:  # msgpack raises a zoo of ValueError/TypeError/ExtraData/UnpackException
         raise DecodeError(f"not valid msgpack: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(envelope, dict) or set(envelope) != {"t", "m"} or not isinstance(envelope["m"], dict):
-        raise DecodeError("payload is not a {t, m} envelope")
+    if not isinstance(envelope, dict) or set(envelope) != {"t", "m"} or not isinstance(envelope["m"], dict) \
+            or not isinstance(envelope["t"], str):  # a list as type name once raised TypeError (found by the fuzz test)
+        raise DecodeError("payload is not a {t: str, m: map} envelope")
     if envelope["t"] != expected.TYPE:
         known = envelope["t"] if envelope["t"] in _BY_TYPE else "unknown type"
         raise DecodeError(f"expected {expected.TYPE}, got {known!r}")

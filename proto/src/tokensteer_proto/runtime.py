@@ -26,7 +26,10 @@ from .settings import ServiceSettings
 M = TypeVar("M", bound=Message)
 
 FIFO_DEPTH = 256
-"""Most queued events or queries per key; beyond that the oldest are dropped and counted."""
+"""Most queued events or queries per key; beyond that the oldest events are dropped and counted,
+and new queries are answered at once with a `BusyError` error."""
+MAX_ERROR_TEXT = 1000
+"""Longest error reply text (characters)."""
 
 
 def on_stop_signals(stop: Callable[[], None]) -> None:
@@ -42,6 +45,10 @@ def on_stop_signals(stop: Callable[[], None]) -> None:
 
 class QueryError(TokensteerError):
     """A query got no usable answer: an error reply, a timeout, or nobody serving the key."""
+
+
+class BusyError(TokensteerError):
+    """A service already holds as many queries as it queues; the new one is answered with this at once."""
 
 
 class Counters:
@@ -97,6 +104,9 @@ class Inbox(Generic[M]):
                 except DecodeError as exc:
                     self._on_reject(self.key, exc)
                     continue
+                except Exception as exc:  # a decoder bug must not end the service loop: still a rejection
+                    self._on_reject(self.key, DecodeError(f"decoder failed: {type(exc).__name__}: {exc}"))
+                    continue
                 self._counters.add("in")
                 self._latest, self._latest_at = msg, received
                 self._ready.append(msg)
@@ -137,7 +147,7 @@ class Service:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._inboxes: list[tuple[Inbox[Any], Callable[[Any], None] | None]] = []
-        self._queries: collections.deque[zenoh.Query] = collections.deque(maxlen=FIFO_DEPTH)
+        self._queries: collections.deque[zenoh.Query] = collections.deque()  # bounded in _enqueue_query
         self._servers: dict[str, tuple[type[Message] | None, Callable[..., Message]]] = {}
         self._declared: list[Any] = []
         self._seq = 0
@@ -252,7 +262,11 @@ class Service:
             self.log.info("stopped", extra={"counters": self.counters.snapshot()})
 
     def __enter__(self) -> "Service":
-        self.open()
+        try:
+            self.open()
+        except BaseException:  # e.g. setup() refused to start: release the session it opened
+            self.close()
+            raise
         self._thread = threading.Thread(target=self._loop, name=f"{self.name}-loop", daemon=True)
         self._thread.start()
         return self
@@ -281,6 +295,11 @@ class Service:
         self.log.warning("rejected", extra={"key": key, "reason": str(exc)[:300]})
 
     def _enqueue_query(self, query: zenoh.Query) -> None:
+        if len(self._queries) >= FIFO_DEPTH:  # overloaded: say so now rather than drop a query unanswered
+            self.counters.add("busy")
+            self._reply_error(query, BusyError(f"{self.name} has {FIFO_DEPTH} queries waiting"))
+            query.drop()
+            return
         self._queries.append(query)
         self._wake.set()
 
@@ -314,6 +333,7 @@ class Service:
                 self._guard(inbox.key, handler, msg)
 
     def _answer(self, query: zenoh.Query) -> None:
+        """Answer one query: the handler's reply, or an error reply `<ErrorType>: <text>` — never silence."""
         key = str(query.key_expr)
         server = next(((m, h) for k, (m, h) in self._servers.items() if zenoh.KeyExpr(k).intersects(query.key_expr)), None)
         try:
@@ -332,19 +352,24 @@ class Service:
                 reply = handler(request)
             query.reply(query.key_expr, codec.encode(reply))
             self.counters.add("replies")
-        except DecodeError as exc:
-            self._reject(key, exc)
-            query.reply_err(f"rejected: {exc}")
-        except TokensteerError as exc:
-            self.counters.add("refused")
-            self.log.warning("refused", extra={"key": key, "reason": str(exc)[:300]})
-            query.reply_err(f"{type(exc).__name__}: {exc}")
         except Exception as exc:
-            self.counters.add("errors")
-            self.log.exception("handler failed", extra={"key": key})
-            query.reply_err(f"internal error: {type(exc).__name__}")
+            if isinstance(exc, DecodeError):
+                self._reject(key, exc)
+            elif isinstance(exc, TokensteerError):
+                self.counters.add("refused")
+                self.log.warning("refused", extra={"key": key, "reason": str(exc)[:300]})
+            else:
+                self.counters.add("errors")
+                self.log.exception("handler failed", extra={"key": key})
+            self._reply_error(query, exc)
         finally:
             query.drop()
+
+    def _reply_error(self, query: zenoh.Query, exc: Exception) -> None:
+        try:
+            query.reply_err(f"{type(exc).__name__}: {exc}"[:MAX_ERROR_TEXT])
+        except Exception:  # the caller gave up (timeout) or the session is closing
+            self.counters.add("reply_failed")
 
     def _guard(self, what: str, fn: Callable[..., Any], *args: Any) -> None:
         """Run a handler; a typed rejection is counted, a bug is logged, neither stops the service."""

@@ -12,6 +12,7 @@ from tokensteer_proto import codec
 from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent, RobotState
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings
 
+from tokensteer_sim.errors import RenderError
 from tokensteer_sim.service import SimService
 from tokensteer_sim.settings import SimSettings
 
@@ -142,6 +143,21 @@ def test_stop_ends_the_episode(rig) -> None:
     time.sleep(0.5)
     ev = client.command(action="stop")
     assert ev.kind == "stopped" and sim.episode is None
+
+
+@pytest.mark.parametrize("error", [RenderError("no GL context (test)"), RuntimeError("a bug (test)")])
+def test_an_episode_that_cannot_start_gets_a_typed_error_reply(rig, monkeypatch, error) -> None:
+    """The found defect: a scene that failed to build (FatalError in the renderer) left the caller
+    waiting with no events; every failure is now an error reply `<ErrorType>: <text>`."""
+    sim, policy, client = rig
+
+    def broken(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr("tokensteer_sim.service.SimEnv", broken)
+    reply = client.command(action="start", task="block_bowl", seed=0)
+    assert reply == f"{type(error).__name__}: {error}" and sim.episode is None
+    assert not client.events
 
 
 @pytest.mark.parametrize("rig", [(constant_chunk(0.3), {}, {"action_dim": 7})], indirect=True)

@@ -143,7 +143,7 @@ class PolicyService(Service):
             self.count("decode_errors")
             self.log.exception("decode failed")
             return self.message(ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=False,
-                                reason=f"decode failed: {type(exc).__name__}"[:512], spec_version=self.engine.spec_version)
+                                reason=f"decode failed: {type(exc).__name__}: {exc}"[:512], spec_version=self.engine.spec_version)
         r, c = inf.result, inf.chunk
         self.count("chunks_valid" if c.valid else "chunks_invalid")
         actions = self._clip(c.actions) if c.valid else None

@@ -13,3 +13,7 @@ class TaskError(TokensteerError):
 
 class EpisodeError(TokensteerError):
     """An episode command that does not fit the current state (e.g. stop with no episode running)."""
+
+
+class RenderError(TokensteerError):
+    """The sim cannot render: MuJoCo has no usable offscreen GL backend, or no GL context could be made."""

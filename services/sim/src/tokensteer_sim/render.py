@@ -5,6 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from .gl import make_renderer
 from .scene import NAMES
 
 
@@ -17,7 +18,7 @@ class Cameras:
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         self.width, self.height = width, height
-        self._renderer = mujoco.Renderer(model, height=height, width=width)
+        self._renderer = make_renderer(model, height, width)  # RenderError, never a FatalError deep in MuJoCo
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False

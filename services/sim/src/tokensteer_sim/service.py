@@ -9,6 +9,7 @@ joint velocity, gripper as it was. A chunk is never executed twice and a late re
 from __future__ import annotations
 
 import collections
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,7 +23,8 @@ from tokensteer_proto.runtime import QueryError, Service
 
 from .control import check_chunk
 from .env import SimEnv
-from .errors import EpisodeError
+from .errors import EpisodeError, RenderError
+from .gl import probe
 from .recorder import EpisodeRecorder, StepRecord, clean_incomplete
 from .settings import SimSettings
 
@@ -80,6 +82,8 @@ class SimService(Service):
 
     # ----- lifecycle ------------------------------------------------------------------------
     def setup(self) -> None:
+        # a sim that cannot render must not accept episodes: check before the liveliness token goes up
+        self.log.info("rendering works", extra=probe(self.settings.render_check_timeout_s))
         if self.settings.record:
             self.settings.record_root.mkdir(parents=True, exist_ok=True)
             removed = clean_incomplete(self.settings.record_root)
@@ -327,4 +331,8 @@ class SimService(Service):
 
 
 def main() -> int:
-    return SimService(SimSettings()).run()
+    try:
+        return SimService(SimSettings()).run()
+    except RenderError as exc:  # one clear line, a non-zero exit, before anyone sees the sim alive
+        print(f"tokensteer_sim: cannot start: {exc}", file=sys.stderr, flush=True)
+        return 3

@@ -40,6 +40,8 @@ class SimSettings(ServiceSettings):
     """End the episode as soon as the task's success detector fires."""
     policy_spec_timeout_s: float = Field(default=0.3, ge=0.0, le=10.0)
     """At each start, ask `policy/spec` (this long) and refuse a policy whose action space is not ours; 0 skips."""
+    render_check_timeout_s: float = Field(default=60.0, gt=0.0, le=600.0)
+    """At start, rendering one test frame must finish within this (s); else the sim exits non-zero."""
     tick_hz: float = Field(default=200.0, ge=20.0, le=2000.0)
     """How often the robot loop checks its schedule, replies and deadlines."""
 
