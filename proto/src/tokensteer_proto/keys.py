@@ -42,6 +42,11 @@ class Keys:
         """SteeringTokens from the kinematics service (pub/sub)."""
         return f"{self.prefix}/kinematics/steering"
 
+    @property
+    def steering_release(self) -> str:
+        """SteeringRelease from the kinematics service (pub/sub)."""
+        return f"{self.prefix}/kinematics/release"
+
     # policy
     @property
     def policy_spec(self) -> str:
@@ -78,6 +83,16 @@ class Keys:
     def robot_state(self) -> str:
         """RobotState at control rate (pub/sub)."""
         return f"{self.prefix}/sim/state"
+
+    @property
+    def sim_scene(self) -> str:
+        """SceneState for viewers (pub/sub, a few Hz)."""
+        return f"{self.prefix}/sim/scene"
+
+    @property
+    def sim_cameras(self) -> str:
+        """CameraFrames for viewers (pub/sub, a few Hz)."""
+        return f"{self.prefix}/sim/cameras"
 
     # every service
     def alive(self, service: str = "*", instance: str = "*") -> str:

@@ -40,6 +40,8 @@ MAX_IMAGE_SIDE = 512
 MAX_TOKENS = 256
 MAX_HORIZON = 64
 MAX_ACTION_DIM = 32
+MAX_GEOMS = 128
+MAX_LINKS = 16
 
 ImageSide = Annotated[int, Field(ge=8, le=MAX_IMAGE_SIDE)]
 """One side of a camera image, in pixels."""
@@ -148,6 +150,14 @@ class SteeringTokens(Message):
         return self
 
 
+class SteeringRelease(Message):
+    """The steering intent ended (released, or went quiet): tokens made before `stamp` must not be
+    injected any more, even if they have not expired."""
+
+    episode_id: Name | None = None
+    reason: Literal["released", "expired"] = "released"
+
+
 class RobotState(Message):
     """The robot's state at control rate."""
 
@@ -162,6 +172,10 @@ class RobotState(Message):
     progress: Unit = 0.0
     holding: bool = False
     """True while the watchdog holds the arm (no valid fresh chunk)."""
+    steered: bool = False
+    """The action just executed came from a steered chunk."""
+    direction: Direction | None = None
+    """The direction that chunk was steered toward (when steered and named)."""
 
 
 class Observation(Message):
@@ -286,6 +300,49 @@ class SteeringControl(Message):
     window_width: Annotated[int, Field(ge=0, le=MAX_TOKENS)] = 2
 
 
+GeomKind = Literal["box", "sphere", "cylinder", "capsule", "ellipsoid"]
+"""Primitive shapes a viewer can draw. Sizes follow MuJoCo: box half-extents; sphere radius;
+cylinder and capsule (radius, half-length); ellipsoid semi-axes."""
+
+
+class SceneState(Message):
+    """Where the scene's things are, for viewers: primitive geoms with world poses, and the arm's
+    link origins from base to tool. Published by the sim at a modest rate (it carries no images)."""
+
+    episode_id: Name | None = None
+    step: Annotated[int, Field(ge=0)] = 0
+    task: Name | None = None
+    names: list[Name] = Field(max_length=MAX_GEOMS)
+    """The body each geom belongs to (several geoms may share one)."""
+    kinds: list[GeomKind] = Field(max_length=MAX_GEOMS)
+    sizes: Array("float64", (None, 3), max_len=MAX_GEOMS)
+    positions: Array("float64", (None, 3), max_len=MAX_GEOMS)
+    quats: Array("float64", (None, 4), max_len=MAX_GEOMS)
+    """World orientation of each geom, (w, x, y, z)."""
+    colors: Array("float64", (None, 4), max_len=MAX_GEOMS)
+    """RGBA in [0, 1]."""
+    links: Array("float64", (None, 3), max_len=MAX_LINKS)
+    """The arm's link origins, base first, tool point last (world frame, m)."""
+
+    @model_validator(mode="after")
+    def _one_row_per_geom(self) -> Self:
+        n = len(self.names)
+        if len(self.kinds) != n or any(getattr(self, f).shape[0] != n for f in ("sizes", "positions", "quats", "colors")):
+            raise ValueError("names, kinds, sizes, positions, quats and colors need one row per geom")
+        if self.colors.size and (self.colors.min() < 0.0 or self.colors.max() > 1.0):
+            raise ValueError("colors must lie in [0, 1]")
+        return self
+
+
+class CameraFrames(Message):
+    """Both camera images for viewers (the sim publishes them at a modest rate, not every step)."""
+
+    episode_id: Name | None = None
+    step: Annotated[int, Field(ge=0)] = 0
+    exterior_image: Array("uint8", (None, None, 3), max_len=MAX_IMAGE_SIDE)
+    wrist_image: Array("uint8", (None, None, 3), max_len=MAX_IMAGE_SIDE)
+
+
 class EpisodeCommand(Message):
     """Ask the sim to start, stop or reset an episode."""
 
@@ -339,6 +396,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     RawIntentSample,
     DirectionIntent,
     SteeringTokens,
+    SteeringRelease,
     RobotState,
     Observation,
     ActionChunk,
@@ -348,5 +406,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     EpisodeCommand,
     EpisodeEvent,
     ServiceHealth,
+    SceneState,
+    CameraFrames,
 )
 """Every wire message; the codec refuses any other."""

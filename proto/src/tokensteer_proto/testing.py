@@ -23,7 +23,10 @@ from .messages import (
     PolicySpec,
     RawIntentSample,
     RobotState,
+    CameraFrames,
+    SceneState,
     ServiceHealth,
+    SteeringRelease,
     SteeringControl,
     SteeringTokens,
 )
@@ -71,6 +74,7 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
         RobotState(
             **head(6), episode_id="ep-1", step=3, joint_position=rng.normal(size=7), joint_velocity=rng.normal(size=7),
             gripper_position=0.5, ee_position=rng.normal(size=3), ee_quat=np.array([1.0, 0, 0, 0]), progress=0.25,
+            steered=True, direction="left",
         ),
         Observation(
             **head(7), episode_id="ep-1", step=3, exterior_image=img(), wrist_image=img(),
@@ -91,6 +95,14 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
         SteeringControl(**head(12), enabled=True, window_start=1, window_width=4),
         EpisodeCommand(**head(13), action="start", task="block_bowl", seed=7, instruction="pick up the block and place it in the bowl"),
         EpisodeEvent(**head(14), episode_id="ep-1", kind="success", task="block_bowl", seed=7, step=120, detail={"picked": "left", "path_efficiency": 0.71}),
+        SteeringRelease(**head(16), episode_id="ep-1", reason="released"),
+        SceneState(
+            **head(17), episode_id="ep-1", step=3, task="block_bowl", names=["block_red", "bowl"], kinds=["box", "cylinder"],
+            sizes=np.array([[0.02, 0.02, 0.02], [0.07, 0.004, 0.0]]), positions=rng.normal(size=(2, 3)),
+            quats=np.array([[1.0, 0, 0, 0], [0.0, 1.0, 0, 0]]), colors=np.array([[0.8, 0.1, 0.1, 1.0], [0.1, 0.1, 0.4, 1.0]]),
+            links=rng.normal(size=(9, 3)),
+        ),
+        CameraFrames(**head(18), episode_id="ep-1", step=3, exterior_image=img(), wrist_image=img()),
         ServiceHealth(**head(15), service="sim", instance="sim-0", state="ok", uptime_s=3.5, counters={"in": 4, "rejected": 1}, listen=["tcp/127.0.0.1:7447"], keys=["a/b"], served=["a/c"]),
     ]
 

@@ -11,7 +11,7 @@ import zenoh
 
 from tokensteer_proto import codec, robot
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState, SteeringTokens
+from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState, SteeringRelease, SteeringTokens
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.testing import free_port, unique_namespace, wait_alive
 from tokensteer_kinematics.service import KinematicsService, KinematicsSettings
@@ -28,6 +28,9 @@ class Peer:
         self.tokens: queue.Queue[SteeringTokens] = queue.Queue()
         self.sub = self.session.declare_subscriber(
             self.keys.steering_tokens, lambda s: self.tokens.put(codec.decode(s.payload.to_bytes(), SteeringTokens)))
+        self.releases: queue.Queue[SteeringRelease] = queue.Queue()
+        self.release_sub = self.session.declare_subscriber(
+            self.keys.steering_release, lambda s: self.releases.put(codec.decode(s.payload.to_bytes(), SteeringRelease)))
         self.spec = spec
         self.queryable = self.session.declare_queryable(self.keys.policy_spec, self._answer)
         self.seq = 0
@@ -71,6 +74,7 @@ class Peer:
 
     def close(self) -> None:
         self.sub.undeclare()
+        self.release_sub.undeclare()
         self.queryable.undeclare()
         self.session.close()
 
@@ -110,13 +114,31 @@ def test_intent_becomes_tokens_until_released(peer, policy_spec):
             peer.state(gripper=1.0)
             time.sleep(0.07)
         assert len(peer.drain()) >= 2
+        assert peer.releases.empty()
         peer.intent(None)
+        release = peer.releases.get(timeout=3.0)   # announced at once, so the policy stops injecting
+        assert (release.reason, release.episode_id) == ("released", "ep-7")
+        assert release.stamp >= max(t.stamp for t in [tokens, *peer.drain()])
         time.sleep(0.2)
         peer.drain()
         peer.state()
         time.sleep(0.3)
         assert peer.drain() == []
         assert svc.counters.snapshot().get("released") == 1
+        peer.intent(None)                          # a second release of nothing announces nothing
+        time.sleep(0.2)
+        assert peer.releases.empty()
+
+
+def test_an_intent_that_goes_quiet_is_released(peer):
+    with KinematicsService(peer.settings(intent_hold_s=0.3)) as svc:
+        wait_alive(peer.session, peer.keys.alive("kinematics"), 10)
+        assert wait_until(lambda: svc.spec is not None)
+        peer.state()
+        time.sleep(0.1)
+        peer.intent("forward", 0.5)
+        peer.next_tokens()
+        assert peer.releases.get(timeout=3.0).reason == "expired"
 
 
 def test_bad_input_is_counted_and_the_service_lives(peer):

@@ -15,7 +15,7 @@ from tokensteer_policy.service import PolicyService
 from tokensteer_policy.settings import PolicySettings
 from tokensteer_policy.testing import constant_chunk, make_obs
 from tokensteer_proto import codec, fast
-from tokensteer_proto.messages import PolicySpec, SteeringControl, SteeringTokens
+from tokensteer_proto.messages import PolicySpec, SteeringControl, SteeringRelease, SteeringTokens
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.testing import unique_namespace
 
@@ -66,6 +66,22 @@ def test_only_fresh_same_spec_same_episode_steering_is_used(engine, fast_tok):
     chunk = svc.on_infer(obs)
     assert chunk.valid and chunk.steered and (chunk.window_start, chunk.window_width) == (1, 3)
     assert len(svc._traces) == 1
+
+
+def test_a_release_withdraws_older_tokens_only(engine, fast_tok):
+    svc = PolicyService(settings(), engine)
+    obs = make_obs(0, episode_id="ep")
+    now = time.time()
+    svc.on_steering(tokens(fast_tok, stamp=now - 0.1))
+    assert svc.usable_steering(obs)[1] == "ok"
+    svc.on_release(SteeringRelease(stamp=now, seq=2, sender="kin.test", episode_id="ep"))
+    assert svc.usable_steering(obs) == (None, "none")          # unexpired, but released
+    svc.on_steering(tokens(fast_tok, stamp=now - 0.05))          # made before the release, arrived late
+    assert svc.usable_steering(obs) == (None, "none")
+    svc.on_steering(tokens(fast_tok, stamp=now + 0.01))          # a new press after the release
+    assert svc.usable_steering(obs)[1] == "ok"
+    svc.on_release(SteeringRelease(stamp=now - 1.0, seq=3, sender="kin.test"))  # an old release drops nothing newer
+    assert svc.usable_steering(obs)[1] == "ok"
 
 
 def test_spec_is_announced_at_start_and_on_change(engine, tiny_ckpt):

@@ -3,7 +3,8 @@
 It asks the policy for its spec at start (retrying until one answers) and recompiles whenever
 the policy publishes a new one. An active intent is turned into tokens at once and then again
 at `publish_hz` from the newest robot state until it is released or goes quiet for
-`intent_hold_s`; every message expires `ttl_s` after it is made. Bad intents, a missing or
+`intent_hold_s`, which is announced with a SteeringRelease (so the policy stops injecting at once
+instead of at the tokens' expiry); every message expires `ttl_s` after it is made. Bad intents, a missing or
 unusable spec and stale robot state are typed errors: counted (by error class), logged, never fatal.
 """
 
@@ -15,7 +16,7 @@ import numpy as np
 from pydantic import Field
 
 from tokensteer_proto.errors import SpecMismatchError, StaleError, TokensteerError
-from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState
+from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState, SteeringRelease
 from tokensteer_proto.runtime import Service
 from tokensteer_proto.settings import ServiceSettings
 
@@ -111,6 +112,7 @@ class KinematicsService(Service):
         if not intent.active:
             if self._intent is not None:
                 self.count("released")
+                self._release("released")
             self._intent = None
             return
         try:
@@ -129,6 +131,7 @@ class KinematicsService(Service):
             if time.monotonic() - self._intent_at > self.settings.intent_hold_s:
                 self._intent = None
                 self.count("intent_expired")
+                self._release("expired")
                 return
             self._steer()
 
@@ -155,6 +158,12 @@ class KinematicsService(Service):
         self._last_error = ""
         if tokens.speed_scale < 0.999:
             self.count("scaled")
+
+    def _release(self, reason: str) -> None:
+        """Tell the policy (and anyone else) that the tokens sent so far no longer stand."""
+        state = self._state.latest()
+        self.publish(self.keys.steering_release, self.message(
+            SteeringRelease, episode_id=state.episode_id if state is not None else None, reason=reason))
 
     def _failed(self, exc: TokensteerError, *, quiet: bool = False) -> None:
         """Count an error by class; when `quiet` (nobody re-raises it), log it only when it changes."""

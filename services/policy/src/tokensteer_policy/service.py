@@ -5,7 +5,8 @@
 - `keys.policy_infer` (queryable): Observation -> ActionChunk. The newest SteeringTokens (a newer
   message supersedes older ones) are injected only if unexpired (now <= expires), built for the
   current spec_version, for this episode (or for no particular episode), of the spec's shape and
-  with ids in the FAST range; otherwise the decode is unsteered.
+  with ids in the FAST range, and not withdrawn by a later SteeringRelease (`keys.steering_release`);
+  otherwise the decode is unsteered.
 - `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w.
 - `keys.policy_trace` (pub): a DecodeTrace of every decode, published on the next tick (<= 0.1 s)
   so that computing its statistics never delays the chunk.
@@ -17,7 +18,8 @@ import time
 
 import numpy as np
 
-from tokensteer_proto.messages import MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SteeringControl, SteeringTokens
+from tokensteer_proto.messages import (MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SteeringControl,
+                                      SteeringRelease, SteeringTokens)
 from tokensteer_proto.runtime import Service
 
 from .engine import PROMPT_FORMAT, PolicyEngine
@@ -36,11 +38,12 @@ class PolicyService(Service):
         self.b = settings.window_start
         self.w = settings.window_width
         self._steering: SteeringTokens | None = None
+        self._released_at = 0.0
         self._traces: list[tuple[Observation, object, object, str]] = []
         self._next_engine: PolicyEngine | None = None
         self._episode_chunks: tuple[str | None, int] = (None, 0)
         """(episode, chunks decoded for it so far): the engine samples only an episode's first chunks."""
-        self._control_in = self._steering_in = None  # inboxes, declared in setup()
+        self._control_in = self._steering_in = self._release_in = None  # inboxes, declared in setup()
         self._spec = self._make_spec()
 
     # ------------------------------------------------------------------ setup
@@ -50,6 +53,7 @@ class PolicyService(Service):
         # polled (no handler) so that an inference always sees what arrived before it
         self._control_in = self.subscribe(self.keys.policy_control, SteeringControl, fifo=True)
         self._steering_in = self.subscribe(self.keys.steering_tokens, SteeringTokens, fifo=True)
+        self._release_in = self.subscribe(self.keys.steering_release, SteeringRelease, fifo=True)
         self.publish(self.keys.policy_spec, self._spec)
 
     def tick(self, now: float) -> None:
@@ -66,13 +70,14 @@ class PolicyService(Service):
             self.publish(self.keys.policy_trace, self._trace(obs, r, c, version))
 
     def _pump(self) -> None:
-        if self._control_in is None or self._steering_in is None:
+        if self._control_in is None or self._steering_in is None or self._release_in is None:
             return
         self._apply_engine()
         for msg in self._control_in.drain():
             self.on_control(msg)
-        for msg in self._steering_in.drain():
-            self.on_steering(msg)
+        # tokens and releases in the order they were made, so a release drops only older tokens
+        for msg in sorted([*self._steering_in.drain(), *self._release_in.drain()], key=lambda m: m.stamp):
+            (self.on_release if isinstance(msg, SteeringRelease) else self.on_steering)(msg)
 
     def _make_spec(self) -> PolicySpec:
         e = self.engine
@@ -105,8 +110,17 @@ class PolicyService(Service):
         self.log.info("steering control", extra={"enabled": self.enabled, "b": self.b, "w": self.w})
 
     def on_steering(self, msg: SteeringTokens) -> None:
+        if msg.stamp <= self._released_at:
+            return  # made before a release that already arrived
         if self._steering is None or msg.stamp >= self._steering.stamp:
             self._steering = msg
+
+    def on_release(self, msg: SteeringRelease) -> None:
+        """The intent ended: drop the tokens made before the release."""
+        self._released_at = max(self._released_at, msg.stamp)
+        if self._steering is not None and self._steering.stamp <= msg.stamp:
+            self._steering = None
+            self.count("steering_released")
 
     def usable_steering(self, obs: Observation, now: float | None = None) -> tuple[SteeringTokens | None, str]:
         """The steering tokens to inject for `obs`, or None and why not."""

@@ -4,6 +4,8 @@ Each cycle it publishes an Observation, queries `policy/infer` for an ActionChun
 executes the first N actions open loop at 15 Hz, and repeats until success, timeout or stop. With
 no valid fresh chunk (late, missing, invalid, or failing the action checks) the arm holds: zero
 joint velocity, gripper as it was. A chunk is never executed twice and a late reply is dropped.
+With `interrupt_on_steering`, a change of the steering command cuts the open-loop chunk short
+(`interrupt.py`). For viewers it publishes the scene and both cameras at `view_hz` (`viewdata.py`).
 """
 
 from __future__ import annotations
@@ -18,15 +20,18 @@ import numpy as np
 from tokensteer_proto import codec
 from tokensteer_proto import robot
 from tokensteer_proto.errors import DecodeError, SpecMismatchError, TokensteerError
-from tokensteer_proto.messages import ActionChunk, EpisodeCommand, EpisodeEvent, Observation, PolicySpec, RobotState
+from tokensteer_proto.messages import (ActionChunk, CameraFrames, EpisodeCommand, EpisodeEvent, Observation, PolicySpec,
+                                      RobotState, SceneState, SteeringRelease, SteeringTokens)
 from tokensteer_proto.runtime import QueryError, Service
 
 from .control import check_chunk
 from .env import SimEnv
 from .errors import EpisodeError, RenderError
 from .gl import probe
+from .interrupt import SteeringWatch
 from .recorder import EpisodeRecorder, StepRecord, clean_incomplete
 from .settings import SimSettings
+from .viewdata import ViewSource
 
 CONTROL_PERIOD = 1.0 / 15.0
 
@@ -65,6 +70,8 @@ class Episode:
     chunks: int = 0
     first_images: tuple[np.ndarray, np.ndarray] | None = None
     """The images the current chunk was computed from: the recorded observation of its first step."""
+    interrupted: bool = False
+    """The open-loop chunk was cut short for a steering change: run the next chunk as soon as it comes."""
 
 
 class SimService(Service):
@@ -79,6 +86,9 @@ class SimService(Service):
         self._replies: collections.deque[tuple[int, bytes | None, str | None]] = collections.deque(maxlen=64)
         self._token = 0
         self._episodes = 0
+        self._watch = SteeringWatch()
+        self._view = ViewSource(settings.view_size)
+        self._next_view_at = 0.0
 
     # ----- lifecycle ------------------------------------------------------------------------
     def setup(self) -> None:
@@ -94,10 +104,14 @@ class SimService(Service):
             logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
             import lerobot.datasets.lerobot_dataset  # noqa: F401  (slow import, done before serving)
         self.serve(self.keys.sim_episode, EpisodeCommand, self.on_command)
+        if self.settings.interrupt_on_steering:
+            self.subscribe(self.keys.steering_tokens, SteeringTokens, self.on_steering_tokens, fifo=True)
+            self.subscribe(self.keys.steering_release, SteeringRelease, self.on_steering_release, fifo=True)
 
     def teardown(self) -> None:
         if self.episode is not None:
             self._end("stopped", {"reason": "service stopping"})
+        self._view.close()
         if self.env is not None:
             self.env.close()
 
@@ -118,6 +132,7 @@ class SimService(Service):
         env = self._env_for(task)
         env.reset(cmd.seed, cmd.instruction)
         self._publish_state(None)
+        self._publish_view(None)
         return self.message(EpisodeEvent, episode_id="none", kind="stopped", task=task, seed=cmd.seed,
                             instruction=env.instruction, detail={"reset": True})
 
@@ -127,6 +142,7 @@ class SimService(Service):
             size = (self.env.cameras.width, self.env.cameras.height) if self.env else self.settings.camera_size(None)
         current = self.env and (self.env.task.name, self.env.cameras.width, self.env.cameras.height)
         if current != (task, *size):
+            self._view.close()
             if self.env is not None:
                 self.env.close()
             self.env = None
@@ -166,7 +182,9 @@ class SimService(Service):
                                next_step_at=time.monotonic() + CONTROL_PERIOD)
         event = self._event("started", {"width": width, "height": height, "execute_steps": self.episode.execute_steps})
         self.publish(self.keys.sim_events, event)
+        self._watch.reset()
         self._publish_state(self.episode)
+        self._publish_view(self.episode)
         return event
 
     def _event(self, kind: str, detail: dict[str, Any] | None = None) -> EpisodeEvent:
@@ -198,8 +216,31 @@ class SimService(Service):
                     EpisodeEvent, episode_id=ep.episode_id, kind="error", detail={"reason": f"recording failed: {exc}"[:200]}))
         return event
 
+    # ----- interactive steering -------------------------------------------------------------
+    def on_steering_tokens(self, msg: SteeringTokens) -> None:
+        ep = self.episode
+        if ep is not None and msg.episode_id in (None, ep.episode_id) and self._watch.tokens(msg, time.time()):
+            self._interrupt(ep, "steering")
+
+    def on_steering_release(self, msg: SteeringRelease) -> None:
+        ep = self.episode
+        if ep is not None and msg.episode_id in (None, ep.episode_id) and self._watch.release(msg):
+            self._interrupt(ep, "release")
+
+    def _interrupt(self, ep: Episode, why: str) -> None:
+        """Drop the rest of the open-loop chunk (and any request in flight: it predates the change)
+        and ask for a chunk now; the policy has the new tokens, or the release, before this query."""
+        ep.actions.clear()
+        ep.chunk = None
+        ep.pending = None  # its reply, if it comes, is stale
+        ep.interrupted = True
+        self.count(f"interrupts_{why}")
+        self._request_chunk(ep)
+
     # ----- the robot loop -------------------------------------------------------------------
     def tick(self, now: float) -> None:
+        if self.settings.view_hz > 0 and self.episode is not None and time.monotonic() >= self._next_view_at:
+            self._publish_view(self.episode)
         ep = self.episode
         if ep is None or self.env is None:
             return
@@ -275,6 +316,9 @@ class SimService(Service):
             ep.chunk, ep.chunk_step, ep.chunks = chunk, 0, ep.chunks + 1
             ep.actions = collections.deque(actions[: ep.execute_steps])
             ep.first_images = (pending.exterior, pending.wrist)
+            if ep.interrupted:  # act at once instead of at the next slot of the 15 Hz schedule
+                ep.interrupted = False
+                ep.next_step_at = min(ep.next_step_at, time.monotonic())
             self.count("chunks")
 
     def _watchdog(self, ep: Episode, reason: str, deadline_wall: float | None = None) -> None:
@@ -315,19 +359,38 @@ class SimService(Service):
             ), ep.instruction)
         if not hold:
             ep.chunk_step += 1
-        self._publish_state(ep, holding=hold)
+        self._publish_state(ep, holding=hold, chunk=None if hold else chunk)
         if self.settings.stop_on_success and env.success():
+            self._publish_view(ep)  # the last frame
             self._end("success")
         elif env.step_count >= ep.max_steps:
+            self._publish_view(ep)
             self._end("timeout")
 
-    def _publish_state(self, ep: Episode | None, holding: bool = False) -> None:
+    def _publish_state(self, ep: Episode | None, holding: bool = False, chunk: ActionChunk | None = None) -> None:
+        """RobotState after a step; `chunk` is the chunk whose action was just executed."""
         env = self.env
         assert env is not None
         s = env.physics.arm_state()
+        steered = bool(chunk is not None and chunk.steered)
         self.publish(self.keys.robot_state, self.message(
             RobotState, episode_id=ep.episode_id if ep else None, step=env.step_count, joint_position=s.q, joint_velocity=s.qd,
-            gripper_position=s.gripper, ee_position=s.ee_pos, ee_quat=s.ee_quat, progress=env.progress(), holding=holding))
+            gripper_position=s.gripper, ee_position=s.ee_pos, ee_quat=s.ee_quat, progress=env.progress(), holding=holding,
+            steered=steered, direction=chunk.direction if steered else None))
+
+    def _publish_view(self, ep: Episode | None) -> None:
+        """The scene and both cameras for viewers (at `view_hz`; never for the policy)."""
+        env = self.env
+        if self.settings.view_hz <= 0 or env is None:
+            return
+        self._next_view_at = time.monotonic() + 1.0 / self.settings.view_hz
+        episode_id = ep.episode_id if ep else None
+        self.publish(self.keys.sim_scene, self.message(
+            SceneState, episode_id=episode_id, step=env.step_count, task=env.task.name, **self._view.scene(env)))
+        images = self._view.images(env)
+        if images is not None:
+            self.publish(self.keys.sim_cameras, self.message(
+                CameraFrames, episode_id=episode_id, step=env.step_count, exterior_image=images[0], wrist_image=images[1]))
 
 
 def main() -> int:

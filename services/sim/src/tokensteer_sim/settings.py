@@ -44,6 +44,15 @@ class SimSettings(ServiceSettings):
     """At start, rendering one test frame must finish within this (s); else the sim exits non-zero."""
     tick_hz: float = Field(default=200.0, ge=20.0, le=2000.0)
     """How often the robot loop checks its schedule, replies and deadlines."""
+    interrupt_on_steering: bool = False
+    """Interactive steering: when the steering command starts, changes direction or is released,
+    drop the rest of the open-loop chunk and ask the policy at once (the fresh chunk's first action
+    runs as soon as it arrives). Off: the paper's chunk boundary (the experiments keep it)."""
+    view_hz: float = Field(default=5.0, ge=0.0, le=30.0)
+    """Rate of the SceneState and CameraFrames published for viewers while an episode runs; 0: none."""
+    view_size: int | None = Field(default=None, ge=8, le=512)
+    """Side of the images published for viewers. Default: the policy's camera images (no extra
+    rendering); another size renders them separately (~8 ms a pair at 192 on CPU)."""
 
     def camera_size(self, spec: PolicySpec | None) -> tuple[int, int]:
         """(width, height) to render at: these settings, else the policy's training size, else the default."""
