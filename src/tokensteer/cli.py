@@ -105,14 +105,42 @@ def status(
     namespace: Annotated[Optional[str], typer.Option(help="Namespace (default: the one `up` started).")] = None,
 ) -> None:
     """List live services with their heartbeat counters (in, out, rejected, ...)."""
+    connect, namespace = _deployment(connect, namespace)
+    rows = collect_status([connect], namespace)
+    typer.echo(json.dumps(rows) if as_json else format_status(rows))
+
+
+def _deployment(connect: Optional[str], namespace: Optional[str]) -> tuple[str, str]:
+    """Router endpoint and namespace: as given, else those of the deployment `up` started."""
     if connect is None or namespace is None:
         if not _state_file().exists():
             typer.echo("nothing is up (or pass --connect and --namespace)", err=True)
             raise typer.Exit(1)
         state = RunState.load(_state_file())
         connect, namespace = connect or state.router[0], namespace or state.namespace
-    rows = collect_status([connect], namespace)
-    typer.echo(json.dumps(rows) if as_json else format_status(rows))
+    return connect, namespace
+
+
+@app.command()
+def view(
+    connect: Annotated[Optional[str], typer.Option(help="Router endpoint (default: the one `up` started).")] = None,
+    namespace: Annotated[Optional[str], typer.Option(help="Namespace (default: the one `up` started).")] = None,
+    viewer: Annotated[str, typer.Option(help="native, web (a URL to open in a browser; for SSH), none, or auto: native where there is a display.")] = "auto",
+    viewer_url: Annotated[Optional[str], typer.Option(help="Send to a rerun viewer that is already running (rerun+http://host:port/proxy).")] = None,
+    save_dir: Annotated[Optional[Path], typer.Option(help="Save each episode as <dir>/<episode_id>.rrd (replay: `rerun FILE`).")] = None,
+    bind: Annotated[str, typer.Option(help="Address the web viewer listens on.")] = "127.0.0.1",
+    grpc_port: Annotated[int, typer.Option(help="Port of rerun's gRPC proxy.")] = 9876,
+    web_port: Annotated[int, typer.Option(help="Port of the web viewer page.")] = 9090,
+) -> None:
+    """Join a deployment over Zenoh and show it live in rerun: cameras, scene, intent, tokens, events."""
+    from tokensteer_proto.settings import ZenohSettings
+    from tokensteer_view.service import ViewService
+    from tokensteer_view.settings import ViewSettings
+
+    connect, namespace = _deployment(connect, namespace)
+    settings = ViewSettings(namespace=namespace, instance=f"view-{os.getpid()}", zenoh=ZenohSettings(mode="client", connect=[connect]),
+                            viewer=viewer, viewer_url=viewer_url, save_dir=save_dir, bind=bind, grpc_port=grpc_port, web_port=web_port)
+    raise typer.Exit(ViewService(settings).run())
 
 
 @app.command()

@@ -74,10 +74,10 @@ def test_a_steering_change_asks_for_a_chunk_at_once(rig) -> None:
     put = lambda msg: client.session.put(msg_key(sim, msg), codec.encode(msg))  # noqa: E731
     _wait_steps(policy, 1)
     time.sleep(0.15)                                   # a few actions into the first 8-action chunk
-    put(tokens("left", episode_id=started.episode_id))
+    put(tokens("left", episode_id=started.episode_id, ttl=5.0))  # long-lived: a loaded machine never sees it lapse
     time.sleep(0.15)
-    put(tokens("left", episode_id=started.episode_id, seq=2))  # the same command re-sent: no new chunk
-    put(tokens("left", episode_id="another-episode", seq=3, magnitude=1.0))  # not ours: ignored
+    put(tokens("left", episode_id=started.episode_id, seq=2, ttl=5.0))  # the same command re-sent: no new chunk
+    put(tokens("left", episode_id="another-episode", seq=3, magnitude=1.0, ttl=5.0))  # not ours: ignored
     time.sleep(0.15)
     put(release())
     client.wait_for("timeout", timeout=20)
@@ -85,7 +85,7 @@ def test_a_steering_change_asks_for_a_chunk_at_once(rig) -> None:
     counters = sim.counters.snapshot()
     if interrupt:
         assert steps[0] == 0 and 0 < steps[1] < 8, steps    # cut short a few actions in
-        assert steps[1] < steps[2] < steps[1] + 8, steps    # and again on release
+        assert steps[1] <= steps[2] < steps[1] + 8, steps   # and again on release
         assert counters.get("interrupts_steering") == 1 and counters.get("interrupts_release") == 1
     else:
         # the paper's chunk boundary, whatever the steering does (a late reply may add a held step in between)

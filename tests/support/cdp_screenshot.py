@@ -1,0 +1,95 @@
+"""Screenshot a page in headless Chromium after it has rendered for a while (Chrome DevTools Protocol).
+
+`chromium --screenshot` shoots at the load event, long before a WebAssembly app such as rerun's web
+viewer has drawn anything; this drives the browser over its DevTools websocket instead:
+    python tests/support/cdp_screenshot.py URL OUT.png [--wait 20] [--size 1600x1000]
+Prints what the page said in its console on errors. Exit code 0 when the PNG was written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import json
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+
+async def _shoot(ws_url: str, url: str, out: Path, wait_s: float, width: int, height: int) -> list[str]:
+    import websockets
+
+    console: list[str] = []
+    async with websockets.connect(ws_url, max_size=64 * 2**20) as ws:
+        ids = iter(range(1, 10_000))
+
+        async def call(method: str, **params: object) -> dict:
+            mid = next(ids)
+            await ws.send(json.dumps({"id": mid, "method": method, "params": params}))
+            while True:
+                msg = json.loads(await ws.recv())
+                if msg.get("method") in ("Runtime.consoleAPICalled", "Runtime.exceptionThrown"):
+                    console.append(json.dumps(msg.get("params"))[:300])
+                if msg.get("id") == mid:
+                    return msg.get("result", {})
+
+        await call("Runtime.enable")
+        await call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
+        await call("Page.navigate", url=url)
+        end = time.monotonic() + wait_s
+        while time.monotonic() < end:  # keep reading events while the app loads and draws
+            try:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=max(0.1, end - time.monotonic())))
+                if msg.get("method") in ("Runtime.consoleAPICalled", "Runtime.exceptionThrown"):
+                    console.append(json.dumps(msg.get("params"))[:300])
+            except asyncio.TimeoutError:
+                break
+        shot = await call("Page.captureScreenshot", format="png")
+        out.write_bytes(base64.b64decode(shot["data"]))
+    return console
+
+
+def screenshot(url: str, out: Path, wait_s: float = 20.0, size: tuple[int, int] = (1600, 1000), chromium: str | None = None) -> list[str]:
+    """Open `url` in headless Chromium, wait `wait_s`, save a PNG to `out`; returns console lines."""
+    exe = chromium or shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        raise FileNotFoundError("chromium is not installed (Debian package `chromium`)")
+    with tempfile.TemporaryDirectory() as profile:
+        proc = subprocess.Popen([exe, "--headless=new", "--no-sandbox", "--no-first-run", "--remote-debugging-port=0",
+                                 f"--user-data-dir={profile}", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                                 f"--window-size={size[0]},{size[1]}", "about:blank"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            port_file = Path(profile) / "DevToolsActivePort"
+            deadline = time.monotonic() + 30
+            while not port_file.exists() or len(port_file.read_text().splitlines()) < 2:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError("chromium did not open its DevTools port")
+                time.sleep(0.1)
+            port = int(port_file.read_text().splitlines()[0])
+            import urllib.request
+
+            targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10).read())
+            page = next(t for t in targets if t.get("type") == "page")
+            return asyncio.run(_shoot(page["webSocketDebuggerUrl"], url, out, wait_s, *size))
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("url")
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--wait", type=float, default=20.0)
+    ap.add_argument("--size", default="1600x1000")
+    a = ap.parse_args()
+    w, h = (int(v) for v in a.size.split("x"))
+    lines = screenshot(a.url, a.out, a.wait, (w, h))
+    print("\n".join(lines[-20:]))
