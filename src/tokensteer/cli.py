@@ -122,6 +122,36 @@ def _deployment(connect: Optional[str], namespace: Optional[str]) -> tuple[str, 
 
 
 @app.command()
+def steer(
+    task: Annotated[str, typer.Option(help="Task to steer (block_bowl, language_blocks, scattered_blocks, drawer, sponge_swap).")] = "block_bowl",
+    seed: Annotated[int, typer.Option(help="Seed of the first episode (`n` moves to the next).")] = 0,
+    magnitude: Annotated[float, typer.Option(help="Steering speed of a key press (m/s; the paper's user study: 0.5).")] = 0.5,
+    window_width: Annotated[int, typer.Option(help="Injection window w (tokens; the user study: 4).")] = 4,
+    window_start: Annotated[int, typer.Option(help="Injection start b.")] = 0,
+    max_steps: Annotated[int, typer.Option(help="Episode timeout in 15 Hz steps.")] = 600,
+    interrupt: Annotated[bool, typer.Option(help="A key press drops the rest of the open-loop chunk and acts at once.")] = True,
+    viewer: Annotated[str, typer.Option(help="auto (a window with a display, else the web viewer), native, web or none.")] = "auto",
+    grpc_port: Annotated[int, typer.Option(help="Port of rerun's gRPC proxy.")] = 9876,
+    web_port: Annotated[int, typer.Option(help="Port of the web viewer.")] = 9090,
+    out: Annotated[Path, typer.Option(help="Where the session summary and each episode's .rrd go.")] = Path("runs/steer"),
+) -> None:
+    """Steer it yourself: services up, the live view, an episode started, this terminal as the keyboard."""
+    from .steer import SteerOptions, format_summary, run_steer
+
+    if _state_file().exists() and _pid_alive(RunState.load(_state_file()).launcher_pid):
+        typer.echo(f"a deployment is already up (state in {_state_file()}); run `tokensteer down` first", err=True)
+        raise typer.Exit(2)
+    stop = threading.Event()
+    on_stop_signals(stop.set)
+    options = SteerOptions(task=task, seed=seed, magnitude=magnitude, window_width=window_width, window_start=window_start,
+                           max_steps=max_steps, interrupt=interrupt, viewer=viewer, grpc_port=grpc_port, web_port=web_port,
+                           out_dir=out)
+    summary = run_steer(options, stop)
+    typer.echo(format_summary(summary))
+    typer.echo(f"(summary in {out / 'session.json'}, episodes as .rrd in {out / 'rrd'}: replay with `rerun FILE`)")
+
+
+@app.command()
 def view(
     connect: Annotated[Optional[str], typer.Option(help="Router endpoint (default: the one `up` started).")] = None,
     namespace: Annotated[Optional[str], typer.Option(help="Namespace (default: the one `up` started).")] = None,

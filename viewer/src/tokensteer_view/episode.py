@@ -16,6 +16,8 @@ ARROW_M_PER_MPS = 0.3
 """Length of the intent arrow per m/s of commanded speed (0.5 m/s -> 15 cm)."""
 STEERED, FREE = (240, 120, 20), (40, 110, 230)
 """Colours of steered and free (policy-chosen) things: path segments, tokens."""
+EYE, LOOK_AT = (-0.45, 1.05, 0.95), (0.5, 0.0, 0.1)
+"""The 3D view's start pose: behind and left of the robot, above the table (base frame, m)."""
 _EVENT_LEVEL = {"hold": "WARN", "error": "ERROR", "timeout": "WARN", "success": "INFO"}
 
 
@@ -24,7 +26,8 @@ def blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(rrb.Horizontal(
         rrb.Vertical(rrb.Spatial2DView(origin="cameras/exterior", name="exterior camera"),
                      rrb.Spatial2DView(origin="cameras/wrist", name="wrist camera")),
-        rrb.Vertical(rrb.Spatial3DView(origin="world", name="scene, tool path, intent"),
+        rrb.Vertical(rrb.Spatial3DView(origin="world", name="scene, tool path, intent",
+                                       eye_controls=rrb.EyeControls3D(position=EYE, look_target=LOOK_AT, eye_up=(0.0, 0.0, 1.0))),
                      rrb.TextLogView(origin="events", name="episode events"), row_shares=[3, 1]),
         rrb.Vertical(rrb.TextDocumentView(origin="tokens/stream", name="token stream"),
                      rrb.BarChartView(origin="tokens/entropy", name="entropy per position (nats)"),

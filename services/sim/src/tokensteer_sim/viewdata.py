@@ -22,6 +22,9 @@ _KINDS = {
     mujoco.mjtGeom.mjGEOM_ELLIPSOID: "ellipsoid",
 }
 _VISIBLE_GROUPS = (0, 1, 2)  # as the cameras render; group 3 holds the arm's collision hulls
+BACKDROP_HALF_SIZE = 1.0
+"""Geoms larger than this (m, any half-extent) are the room's backdrop walls: left out, they would
+only hide the table from a viewer's free camera."""
 
 
 class SceneGeoms:
@@ -31,7 +34,8 @@ class SceneGeoms:
         self.model = model
         self.ids = np.array([g for g in range(model.ngeom)
                              if int(model.geom_type[g]) in _KINDS and int(model.geom_group[g]) in _VISIBLE_GROUPS
-                             and model.geom_rgba[g, 3] > 0.0], dtype=np.int64)
+                             and model.geom_rgba[g, 3] > 0.0 and model.geom_size[g].max() <= BACKDROP_HALF_SIZE],
+                            dtype=np.int64)
         self.names = [model.body(int(model.geom_bodyid[g])).name or "world" for g in self.ids]
         self.kinds = [_KINDS[int(model.geom_type[g])] for g in self.ids]
         self.sizes = model.geom_size[self.ids].astype(np.float64)

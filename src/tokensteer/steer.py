@@ -1,0 +1,350 @@
+"""`tokensteer steer`: steer the robot yourself, from this terminal, and watch it in rerun.
+
+One command brings everything up — the router and services as `tokensteer up` starts them (the
+sim with `interrupt_on_steering`, so a key press acts at once), the live view (`tokensteer
+view`: a native window with a display, the web viewer's URL without one) — and starts an episode
+of the task. This terminal is the keyboard: arrows/WASD, R/F and space go on to the keyboard
+plugin of the intent service (through a FIFO, so this process keeps the terminal and its
+status line); `t` toggles token steering, `n` starts the next episode, `q` quits. At the end
+a summary of the session is printed and written as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import select
+import threading
+import time
+import uuid
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+from tokensteer_proto import codec
+from tokensteer_proto.errors import DecodeError
+from tokensteer_proto.keys import Keys
+from tokensteer_proto.messages import (DecodeTrace, DirectionIntent, EpisodeCommand, EpisodeEvent, PolicySpec, RobotState,
+                                      SteeringControl)
+
+from .definitions import ServiceDefinition, load_definitions
+from .launcher import Launcher, client_settings, state_dir
+from .terminal import Terminal, split_keys
+
+HELP = "arrows/WASD move, R up, F down, space release | t: token steering on/off, n: next episode, q: quit"
+ENDS = ("success", "timeout", "stopped", "error")
+
+
+@dataclass
+class SteerOptions:
+    task: str = "block_bowl"
+    seed: int = 0
+    """Seed of the first episode; `n` moves on to the next seed."""
+    magnitude: float = 0.5
+    """Steering speed of a key press (m/s): the paper's user study used 0.5."""
+    window_start: int = 0
+    window_width: int = 4
+    """Injection window [b, b+w): the user study forced 4 tokens."""
+    max_steps: int = 600
+    interrupt: bool = True
+    """A key press drops the rest of the open-loop chunk (off: wait for the chunk boundary)."""
+    viewer: str = "auto"
+    """auto, native, web or none (see `tokensteer view`)."""
+    grpc_port: int = 9876
+    web_port: int = 9090
+    view_size: int = 192
+    """Side of the camera images shown in the view (the policy itself sees its own size)."""
+    out_dir: Path = Path("runs/steer")
+    """Where the session summary and each episode's .rrd go."""
+    startup_timeout_s: float = 180.0
+
+
+@dataclass
+class EpisodeTally:
+    """What one episode did, for the status line and the summary."""
+
+    episode_id: str
+    seed: int
+    step: int = 0
+    result: str = "running"
+    success: bool = False
+    chunks: int = 0
+    steered_chunks: int = 0
+    tokens_injected: int = 0
+    tokens_decoded: int = 0
+    picked: str | None = None
+    key_to_action_ms: list[float] = field(default_factory=list)
+    """Each steering key press (start or change of direction) to the first action steered that way."""
+
+
+def steer_definitions(options: SteerOptions, fifo: Path, policy_env: dict[str, str], rrd_dir: Path) -> list[ServiceDefinition]:
+    """The services as `up` starts them, set for a person at the keyboard, plus the view."""
+    overrides = {
+        "intent": {"TOKENSTEER_INTENT_PLUGINS": "keyboard",
+                   "TOKENSTEER_PLUGIN_OPTIONS": json.dumps({"keyboard": {"input": str(fifo)}}),
+                   "TOKENSTEER_FILTER__MAGNITUDE": str(options.magnitude)},
+        "policy": {**policy_env, "TOKENSTEER_WINDOW_START": str(options.window_start),
+                   "TOKENSTEER_WINDOW_WIDTH": str(options.window_width)},
+        "sim": {"TOKENSTEER_INTERRUPT_ON_STEERING": str(options.interrupt).lower(), "TOKENSTEER_VIEW_SIZE": str(options.view_size),
+                "TOKENSTEER_POLICY_SPEC_TIMEOUT_S": "5", "TOKENSTEER_MAX_STEPS": str(options.max_steps)},
+    }
+    defs = [replace(d, environment={**d.environment, **overrides.get(d.name, {})}) for d in load_definitions()]
+    view = ServiceDefinition("view", ["python", "-m", "tokensteer_view"], {
+        "TOKENSTEER_VIEWER": options.viewer, "TOKENSTEER_GRPC_PORT": str(options.grpc_port),
+        "TOKENSTEER_WEB_PORT": str(options.web_port), "TOKENSTEER_SAVE_DIR": str(rrd_dir.resolve())})
+    return [*defs, view]
+
+
+class KeyPipe:
+    """The FIFO the keyboard plugin reads: opened read-write here first, so the plugin never sees
+    end-of-input before this session ends; writes never block (a full pipe drops the keys)."""
+
+    def __init__(self, path: Path) -> None:
+        path.unlink(missing_ok=True)
+        os.mkfifo(path, 0o600)
+        self.path = path
+        self.fd = os.open(path, os.O_RDWR | os.O_NONBLOCK)
+
+    def write(self, data: bytes) -> None:
+        try:
+            os.write(self.fd, data)
+        except BlockingIOError:
+            pass
+
+    def close(self) -> None:
+        os.close(self.fd)
+        self.path.unlink(missing_ok=True)
+
+
+class Session:
+    """Episode control, the status line and the tally, driven by what arrives over Zenoh."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, options: SteerOptions, say: Callable[[str], None]) -> None:
+        self.z, self.keys, self.options, self.say = session, keys, options, say
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        models = {keys.robot_state: RobotState, keys.policy_trace: DecodeTrace, keys.sim_events: EpisodeEvent,
+                  keys.intent_direction: DirectionIntent}
+        self._models = models
+        self._subs = [session.declare_subscriber(k, lambda s: self.inbox.put((str(s.key_expr), s.payload.to_bytes())))
+                      for k in models]
+        self.episodes: list[EpisodeTally] = []
+        self.intent: DirectionIntent | None = None
+        self.state: RobotState | None = None
+        self.trace: DecodeTrace | None = None
+        self.steering = True
+        self.seed = options.seed
+        self._seq = 0
+        self._pressed: tuple[float, str] | None = None
+        """(when, direction) of the last steering key press not yet seen executed."""
+        self._key_at = 0.0
+        """When this session last passed a key on to the keyboard plugin (wall clock)."""
+
+    def forward(self, write: Callable[[bytes], None]) -> Callable[[bytes], None]:
+        """`write`, noting when each key went on (the start of key press -> steered action)."""
+        def send(data: bytes) -> None:
+            self._key_at = time.time()
+            write(data)
+        return send
+
+    @property
+    def current(self) -> EpisodeTally | None:
+        return self.episodes[-1] if self.episodes else None
+
+    def _put(self, key: str, msg) -> None:
+        self.z.put(key, codec.encode(msg))
+
+    def _command(self, action: str, **fields) -> EpisodeEvent:
+        self._seq += 1
+        cmd = EpisodeCommand.now("steer", self._seq, action=action, **fields)
+        for reply in self.z.get(self.keys.sim_episode, payload=codec.encode(cmd), timeout=30.0):
+            if reply.ok is not None:
+                return codec.decode(reply.ok.payload.to_bytes(), EpisodeEvent)
+            raise RuntimeError(f"the sim refused to {action}: {reply.err.payload.to_string()}")
+        raise RuntimeError(f"the sim did not answer {action} within 30 s")
+
+    def wait_for_policy(self, timeout_s: float = 120.0) -> PolicySpec:
+        """Ask the policy for its spec until it answers (the sim follows the spec at each start)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for reply in self.z.get(self.keys.policy_spec, timeout=2.0):
+                if reply.ok is not None:
+                    return codec.decode(reply.ok.payload.to_bytes(), PolicySpec)
+        raise RuntimeError(f"the policy did not answer its spec within {timeout_s:.0f} s")
+
+    def start(self) -> None:
+        o = self.options
+        self._seq += 1
+        self._put(self.keys.policy_control, SteeringControl.now("steer", self._seq, enabled=self.steering,
+                                                                window_start=o.window_start, window_width=o.window_width))
+        ev = self._command("start", task=o.task, seed=self.seed, max_steps=o.max_steps)
+        self.episodes.append(EpisodeTally(ev.episode_id, self.seed))
+        self.trace = None
+        self.say(f"episode {len(self.episodes)}: {o.task} seed {self.seed}: {ev.instruction!r} "
+                 f"(cameras {ev.detail.get('width')}x{ev.detail.get('height')}, {ev.detail.get('execute_steps')} actions a chunk)")
+
+    def next(self) -> None:
+        if self.current is not None and self.current.result == "running":
+            self._command("stop")
+        self.seed += 1
+        self.start()
+
+    def toggle(self) -> None:
+        self.steering = not self.steering
+        o = self.options
+        self._seq += 1
+        self._put(self.keys.policy_control, SteeringControl.now("steer", self._seq, enabled=self.steering,
+                                                                window_start=o.window_start, window_width=o.window_width))
+        self.say(f"token steering {'on' if self.steering else 'off (the policy alone)'}")
+
+    def pump(self) -> None:
+        """Handle everything that arrived."""
+        while True:
+            try:
+                key, payload = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                msg = codec.decode(payload, self._models[key])
+            except DecodeError:
+                continue
+            self._on(msg)
+
+    def _on(self, msg) -> None:
+        ep = self.current
+        if isinstance(msg, DirectionIntent):
+            before = self.intent.direction if self.intent is not None and self.intent.active else None
+            self.intent = msg
+            now = msg.direction if msg.active else None
+            if now is not None and now != before:  # a new press: time it from the key that caused it
+                self._pressed = (min(self._key_at, msg.stamp) if self._key_at else msg.stamp, now)
+            return
+        if ep is None or getattr(msg, "episode_id", None) != ep.episode_id:
+            return
+        if isinstance(msg, RobotState):
+            self.state, ep.step = msg, msg.step
+            if self._pressed is not None and msg.steered and msg.direction == self._pressed[1]:
+                ep.key_to_action_ms.append((msg.stamp - self._pressed[0]) * 1000.0)
+                self._pressed = None
+        elif isinstance(msg, DecodeTrace):
+            self.trace = msg
+            forced = int(msg.forced.sum())
+            ep.chunks += 1
+            ep.steered_chunks += forced > 0
+            ep.tokens_injected += forced
+            ep.tokens_decoded += len(msg.ids)
+        elif isinstance(msg, EpisodeEvent) and msg.kind in ENDS and ep.result == "running":
+            ep.result, ep.success = msg.kind, bool(msg.detail.get("success", False))
+            ep.picked = msg.detail.get("picked_direction") or msg.detail.get("picked")
+            self.say(f"episode {len(self.episodes)} {msg.kind} at step {msg.step}"
+                     + (f", picked {ep.picked}" if ep.picked else "") + " — n: next episode, q: quit")
+
+    def status_line(self) -> str:
+        ep = self.current
+        i = self.intent
+        intent = f"{i.direction or 'vector'} {i.magnitude:.2f} m/s" if i is not None and i.active else "none"
+        chunk = f"{int(self.trace.forced.sum())}/{len(self.trace.ids)}" if self.trace is not None else "-"
+        s = self.state
+        tool = f"x{s.ee_position[0]:+.2f} y{s.ee_position[1]:+.2f} z{s.ee_position[2]:+.2f}" if s is not None else "-"
+        acting = "steered" if s is not None and s.steered else "free"
+        return (f"ep {len(self.episodes)} step {ep.step if ep else 0} | intent {intent} | TS {'on' if self.steering else 'off'} "
+                f"({acting}) | chunk tokens forced/decoded {chunk} | tool {tool} | {ep.result if ep else '-'}")
+
+    def summary(self) -> dict:
+        rows = [asdict(e) for e in self.episodes]
+        lat = sorted(x for e in self.episodes for x in e.key_to_action_ms)
+        return {"task": self.options.task, "episodes": rows, "successes": sum(e.success for e in self.episodes),
+                "key_to_steered_action_ms": {"n": len(lat), "median": lat[len(lat) // 2] if lat else None}}
+
+    def finish(self) -> None:
+        """End a running episode (it counts as stopped) and take in what is still arriving."""
+        if self.current is not None and self.current.result == "running":
+            try:
+                self._command("stop")
+            except RuntimeError as exc:
+                self.say(f"[steer] {exc}")
+            deadline = time.monotonic() + 2.0
+            while self.current.result == "running" and time.monotonic() < deadline:
+                time.sleep(0.05)
+                self.pump()
+        self.pump()
+        for s in self._subs:
+            s.undeclare()
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"session: {len(summary['episodes'])} episode(s) of {summary['task']}, {summary['successes']} succeeded"]
+    for i, e in enumerate(summary["episodes"], 1):
+        lines.append(f"  {i}. seed {e['seed']}: {e['result']} at step {e['step']}" + (f", picked {e['picked']}" if e["picked"] else "")
+                     + f"; {e['steered_chunks']}/{e['chunks']} chunks steered, {e['tokens_injected']}/{e['tokens_decoded']} tokens injected")
+    k = summary["key_to_steered_action_ms"]
+    if k["n"]:
+        lines.append(f"  key press -> first steered action: median {k['median']:.0f} ms over {k['n']} presses")
+    return "\n".join(lines)
+
+
+def run_steer(options: SteerOptions, stop: threading.Event) -> dict:
+    """The interactive session; returns its summary (also written to `out_dir/session.json`)."""
+    from .demo import policy_environment
+
+    namespace = f"steer-{uuid.uuid4().hex[:8]}"
+    options.out_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = state_dir() / "runs" / namespace
+    run_dir.mkdir(parents=True, exist_ok=True)
+    pipe = KeyPipe(run_dir / "keys.fifo")
+    policy_env, model_line = policy_environment()
+    with Terminal() as term:
+        term.say(f"[steer] policy: {model_line}")
+        launcher = Launcher(steer_definitions(options, pipe.path, policy_env, options.out_dir / "rrd"), namespace=namespace,
+                            startup_timeout_s=options.startup_timeout_s, report=lambda line: term.say(f"[steer] {line}"))
+        session = None
+        try:
+            state = launcher.start()
+            state.save(state_dir() / "up.json")  # `tokensteer status` and `down` find this session
+            term.say(f"[steer] view: {view_where(options)}")
+            with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as z:
+                session = Session(z, launcher.keys, options, term.say)
+                session.wait_for_policy()
+                term.say(f"[steer] {HELP}")
+                session.start()
+                while not stop.is_set():
+                    ready, _, _ = select.select([term.fd], [], [], 0.1)
+                    if ready:
+                        data = term.read()
+                        if not data:
+                            break
+                        for command in split_keys(data, session.forward(pipe.write)):
+                            if command == "quit":
+                                stop.set()
+                            elif command == "next":
+                                session.next()
+                            elif command == "toggle":
+                                session.toggle()
+                    session.pump()
+                    term.status(session.status_line())
+                session.finish()
+        finally:
+            launcher.stop()
+            (state_dir() / "up.json").unlink(missing_ok=True)
+            pipe.close()
+    summary = session.summary() if session is not None else {"task": options.task, "episodes": [], "successes": 0,
+                                                              "key_to_steered_action_ms": {"n": 0, "median": None}}
+    (options.out_dir / "session.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def view_where(options: SteerOptions) -> str:
+    """Where the person looks: the web viewer's URL (and the SSH tunnel for it), or a window."""
+    from tokensteer_view.hub import ViewerHub
+    from tokensteer_view.settings import ViewSettings
+
+    kind = ViewSettings(viewer=options.viewer).resolved_viewer()
+    if kind == "none":
+        return "none (episodes are still saved as .rrd)"
+    if kind == "native":
+        return "a rerun window"
+    url = ViewerHub("web", grpc_port=options.grpc_port, web_port=options.web_port).web_url
+    return (f"open {url} in a browser (over SSH first: ssh -L {options.web_port}:127.0.0.1:{options.web_port} "
+            f"-L {options.grpc_port}:127.0.0.1:{options.grpc_port} <this host>)")
