@@ -149,3 +149,39 @@ def test_bad_zenoh_settings_are_rejected(bad):
 def test_bad_namespace_is_rejected():
     with pytest.raises(ValueError):
         ServiceSettings(namespace="a/b")
+
+
+class Slow(Service):
+    """A handler that takes 0.2 s; queries that waited more than 0.1 s for their turn are not handled."""
+
+    name = "slow"
+
+    def setup(self) -> None:
+        self.handled = 0
+        self.serve(self.keys.policy_infer, DirectionIntent, self.infer, max_wait_s=0.1)
+
+    def infer(self, req: DirectionIntent) -> DirectionIntent:
+        self.handled += 1
+        time.sleep(0.2)
+        return req
+
+
+def test_queries_that_waited_too_long_are_answered_stale_not_handled():
+    ns = unique_namespace()
+    with Slow(peer_settings(ns, "a")) as svc:
+        with Service(peer_settings(ns, "b", listen=False, connect=svc.listen_locators())) as peer:
+            assert _connected(svc, peer)
+            answers: list[str] = []
+            closed: list[int] = []
+            request = codec.encode(peer.message(DirectionIntent, active=False, source="burst"))
+            handler = zenoh.handlers.Callback(
+                lambda r: answers.append("ok" if r.ok is not None else r.err.payload.to_string()), lambda: closed.append(1))
+            for _ in range(4):  # at once: the first is handled, the rest wait 0.2 s behind it
+                peer.session.get(peer.keys.policy_infer, handler, payload=request, timeout=10.0)
+            assert _wait(lambda: len(closed) == 4, timeout=10.0)
+            assert answers.count("ok") == 1 and len(answers) == 4, answers
+            assert all(a.startswith("StaleError: waited") for a in answers if a != "ok")
+            assert svc.handled == 1 and svc.counters.snapshot()["stale_queries"] == 3
+            peer.query(peer.keys.policy_infer, peer.message(DirectionIntent, active=False, source="later"), DirectionIntent,
+                       timeout_s=5.0)  # an idle service handles the next one as usual
+            assert svc.handled == 2

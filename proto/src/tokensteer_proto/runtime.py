@@ -17,7 +17,7 @@ from typing import Any, ClassVar, Generic, TypeVar
 import zenoh
 
 from . import codec
-from .errors import DecodeError, TokensteerError
+from .errors import DecodeError, StaleError, TokensteerError
 from .keys import Keys
 from .logs import get_logger
 from .messages import Message, ServiceHealth
@@ -147,8 +147,9 @@ class Service:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._inboxes: list[tuple[Inbox[Any], Callable[[Any], None] | None]] = []
-        self._queries: collections.deque[zenoh.Query] = collections.deque()  # bounded in _enqueue_query
+        self._queries: collections.deque[tuple[float, zenoh.Query]] = collections.deque()  # bounded in _enqueue_query
         self._servers: dict[str, tuple[type[Message] | None, Callable[..., Message]]] = {}
+        self._max_wait: dict[str, float] = {}
         self._declared: list[Any] = []
         self._seq = 0
         self._started = time.monotonic()
@@ -181,9 +182,16 @@ class Service:
         self._declared.append(self._session().declare_subscriber(key, lambda s: inbox.push(s.payload.to_bytes())))
         return inbox
 
-    def serve(self, key: str, request_model: type[Message] | None, handler: Callable[..., Message]) -> None:
-        """Answer queries on `key`: `handler(request)` (or `handler()` when request_model is None)."""
+    def serve(self, key: str, request_model: type[Message] | None, handler: Callable[..., Message], *,
+              max_wait_s: float | None = None) -> None:
+        """Answer queries on `key`: `handler(request)` (or `handler()` when request_model is None).
+
+        `max_wait_s`: a query that waited longer than this for its turn (the service was busy) is
+        answered `StaleError` at once instead of being handled — its asker has moved on, and
+        handling it would only delay the queries behind it."""
         self._servers[key] = (request_model, handler)
+        if max_wait_s is not None:
+            self._max_wait[key] = max_wait_s
         self._declared.append(self._session().declare_queryable(key, self._enqueue_query))
 
     def publish(self, key: str, message: Message) -> None:
@@ -300,7 +308,7 @@ class Service:
             self._reply_error(query, BusyError(f"{self.name} has {FIFO_DEPTH} queries waiting"))
             query.drop()
             return
-        self._queries.append(query)
+        self._queries.append((time.monotonic(), query))
         self._wake.set()
 
     def _loop(self) -> None:
@@ -324,7 +332,7 @@ class Service:
 
     def _dispatch(self) -> None:
         while self._queries:
-            self._answer(self._queries.popleft())
+            self._answer(*self._queries.popleft())
         for inbox, handler in self._inboxes:
             if handler is None:
                 inbox.decode_pending()  # polled by the service: validate and count now, keep for later
@@ -332,14 +340,18 @@ class Service:
             for msg in inbox.drain():
                 self._guard(inbox.key, handler, msg)
 
-    def _answer(self, query: zenoh.Query) -> None:
+    def _answer(self, arrived: float, query: zenoh.Query) -> None:
         """Answer one query: the handler's reply, or an error reply `<ErrorType>: <text>` — never silence."""
         key = str(query.key_expr)
-        server = next(((m, h) for k, (m, h) in self._servers.items() if zenoh.KeyExpr(k).intersects(query.key_expr)), None)
+        served = next((k for k in self._servers if zenoh.KeyExpr(k).intersects(query.key_expr)), None)
         try:
-            if server is None:
+            if served is None:
                 raise QueryError(f"nothing serves {key}")
-            request_model, handler = server
+            request_model, handler = self._servers[served]
+            waited = time.monotonic() - arrived
+            if waited > self._max_wait.get(served, float("inf")):
+                self.counters.add("stale_queries")
+                raise StaleError(f"waited {waited:.3f} s for its turn (limit {self._max_wait[served]} s): not handled")
             if request_model is None:
                 if query.payload is not None and len(query.payload.to_bytes()) > 0:
                     raise DecodeError(f"query on {key} takes no payload")

@@ -49,7 +49,8 @@ class PolicyService(Service):
     # ------------------------------------------------------------------ setup
     def setup(self) -> None:
         self.serve(self.keys.policy_spec, None, self.on_spec)
-        self.serve(self.keys.policy_infer, Observation, self.on_infer)
+        # a query that waited behind a slow decode is not decoded: the sim has given up on it by then
+        self.serve(self.keys.policy_infer, Observation, self.on_infer, max_wait_s=self.settings.infer_max_wait_s)
         # polled (no handler) so that an inference always sees what arrived before it
         self._control_in = self.subscribe(self.keys.policy_control, SteeringControl, fifo=True)
         self._steering_in = self.subscribe(self.keys.steering_tokens, SteeringTokens, fifo=True)

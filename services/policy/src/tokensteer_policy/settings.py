@@ -62,6 +62,11 @@ class PolicySettings(ServiceSettings):
     execute_steps: int | None = Field(default=None, ge=1, le=MAX_HORIZON)
     """Actions of each chunk the sim should run before the next query, announced in the spec.
     Default: `EMBEDDED_EXECUTE_STEPS` for the embedded policy; none for the others (the sim's own, 8)."""
+    infer_max_wait_s: float | None = Field(default=0.3, gt=0.0)
+    """An inference query that waited longer than this for its turn (the policy was busy decoding
+    another) is answered StaleError without decoding: the sim's chunk deadline (0.5 s) would pass
+    before a decode finished, and decoding it would delay the fresh query behind it (a backlog
+    that never clears on a loaded CPU). None: decode every query."""
     steering_enabled: bool = True
     window_start: int = Field(default=0, ge=0, le=MAX_TOKENS)
     window_width: int = Field(default=2, ge=0, le=MAX_TOKENS)
