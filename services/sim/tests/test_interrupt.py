@@ -34,14 +34,15 @@ def release(stamp: float | None = None) -> SteeringRelease:
 
 def test_watch_cuts_on_start_change_release_and_lapse_only() -> None:
     w, t = SteeringWatch(), 1000.0
-    assert w.tokens(tokens("left", stamp=t), t)                  # starts
-    assert not w.tokens(tokens("left", stamp=t + 0.07), t + 0.07)  # a re-send from fresh state
-    assert w.tokens(tokens("forward", stamp=t + 0.1), t + 0.1)     # changes direction
-    assert w.tokens(tokens("forward", 1.0, stamp=t + 0.2), t + 0.2)  # changes speed
+    assert w.tokens(tokens("left", stamp=t))                  # starts
+    assert not w.tokens(tokens("left", stamp=t + 0.07))  # a re-send from fresh state
+    assert w.tokens(tokens("forward", stamp=t + 0.1))     # changes direction
+    assert w.tokens(tokens("forward", 1.0, stamp=t + 0.2))  # changes speed
     assert w.release(release(t + 0.3))                            # released
     assert not w.release(release(t + 0.4))                        # nothing was in force
-    assert w.tokens(tokens("forward", 1.0, stamp=t + 0.5), t + 0.5)
-    assert w.tokens(tokens("forward", 1.0, stamp=t + 2.0), t + 2.0)  # the previous tokens had lapsed: a new start
+    assert w.tokens(tokens("forward", 1.0, stamp=t + 0.5))
+    assert w.tokens(tokens("forward", 1.0, stamp=t + 2.0))  # made after the previous ones expired: a new start
+    assert not w.tokens(tokens("forward", 1.0, stamp=t + 2.05))  # however late the sim handles it
     w.reset()
     assert w.command is None
 

@@ -4,7 +4,7 @@ Interactive steering wants a key press to act at once, not after the rest of the
 (DROID executes 8 of 10 actions: up to 533 ms). The sim watches what the policy acts on —
 SteeringTokens and SteeringRelease from the kinematics service — and asks for a fresh chunk as
 soon as the command they carry changes. Kinematics re-sends the same command at its publish rate
-from fresh robot state; such a repeat changes nothing. Pure logic (the caller passes the time).
+from fresh robot state; such a repeat changes nothing. Pure logic.
 """
 
 from __future__ import annotations
@@ -29,11 +29,13 @@ class SteeringWatch:
 
     command: Command | None = None
     expires: float = 0.0
-    """Wall-clock expiry of the newest tokens: after it, steering has lapsed."""
+    """Expiry of the newest tokens (the sender's clock): tokens made after it resume a lapsed steering."""
 
-    def tokens(self, msg: SteeringTokens, now: float) -> bool:
+    def tokens(self, msg: SteeringTokens) -> bool:
         cmd = command_of(msg)
-        changed = cmd != self.command or now > self.expires  # a new command, or steering resumes after it lapsed
+        # a new command, or steering resumes after it lapsed: judged on the sender's stamps, never on
+        # when the sim got round to it (a sim that was busy for a moment must not see a lapse)
+        changed = cmd != self.command or msg.stamp > self.expires
         self.command, self.expires = cmd, msg.expires
         return changed
 

@@ -219,7 +219,7 @@ class SimService(Service):
     # ----- interactive steering -------------------------------------------------------------
     def on_steering_tokens(self, msg: SteeringTokens) -> None:
         ep = self.episode
-        if ep is not None and msg.episode_id in (None, ep.episode_id) and self._watch.tokens(msg, time.time()):
+        if ep is not None and msg.episode_id in (None, ep.episode_id) and self._watch.tokens(msg):
             self._interrupt(ep, "steering")
 
     def on_steering_release(self, msg: SteeringRelease) -> None:
