@@ -146,7 +146,11 @@ def steer(
     options = SteerOptions(task=task, seed=seed, magnitude=magnitude, window_width=window_width, window_start=window_start,
                            max_steps=max_steps, interrupt=interrupt, viewer=viewer, grpc_port=grpc_port, web_port=web_port,
                            out_dir=out)
-    summary = run_steer(options, stop)
+    try:
+        summary = run_steer(options, stop)
+    except (LaunchError, RuntimeError) as exc:  # a service that did not come up, a sim that refused to start
+        typer.echo(f"[steer] stopped: {exc}", err=True)
+        raise typer.Exit(1)
     typer.echo(format_summary(summary))
     typer.echo(f"(summary in {out / 'session.json'}, episodes as .rrd in {out / 'rrd'}: replay with `rerun FILE`)")
 

@@ -174,29 +174,35 @@ class Session:
                     return codec.decode(reply.ok.payload.to_bytes(), PolicySpec)
         raise RuntimeError(f"the policy did not answer its spec within {timeout_s:.0f} s")
 
-    def start(self) -> None:
+    def _send_control(self) -> None:
         o = self.options
         self._seq += 1
         self._put(self.keys.policy_control, SteeringControl.now("steer", self._seq, enabled=self.steering,
                                                                 window_start=o.window_start, window_width=o.window_width))
+
+    def start(self) -> None:
+        o = self.options
+        self._send_control()
         ev = self._command("start", task=o.task, seed=self.seed, max_steps=o.max_steps)
         self.episodes.append(EpisodeTally(ev.episode_id, self.seed))
         self.trace = None
         self.say(f"episode {len(self.episodes)}: {o.task} seed {self.seed}: {ev.instruction!r} "
                  f"(cameras {ev.detail.get('width')}x{ev.detail.get('height')}, {ev.detail.get('execute_steps')} actions a chunk)")
 
+    def stop(self) -> None:
+        """End the running episode (its reply is its end event)."""
+        ep = self.current
+        if ep is not None and ep.result == "running":
+            self._ended(ep, self._command("stop"))
+
     def next(self) -> None:
-        if self.current is not None and self.current.result == "running":
-            self._command("stop")
+        self.stop()
         self.seed += 1
         self.start()
 
     def toggle(self) -> None:
         self.steering = not self.steering
-        o = self.options
-        self._seq += 1
-        self._put(self.keys.policy_control, SteeringControl.now("steer", self._seq, enabled=self.steering,
-                                                                window_start=o.window_start, window_width=o.window_width))
+        self._send_control()
         self.say(f"token steering {'on' if self.steering else 'off (the policy alone)'}")
 
     def pump(self) -> None:
@@ -235,11 +241,16 @@ class Session:
             ep.steered_chunks += forced > 0
             ep.tokens_injected += forced
             ep.tokens_decoded += len(msg.ids)
-        elif isinstance(msg, EpisodeEvent) and msg.kind in ENDS and ep.result == "running":
-            ep.result, ep.success = msg.kind, bool(msg.detail.get("success", False))
-            ep.picked = msg.detail.get("picked_direction") or msg.detail.get("picked")
-            self.say(f"episode {len(self.episodes)} {msg.kind} at step {msg.step}"
-                     + (f", picked {ep.picked}" if ep.picked else "") + " — n: next episode, q: quit")
+        elif isinstance(msg, EpisodeEvent) and msg.kind in ENDS:
+            self._ended(ep, msg)
+
+    def _ended(self, ep: EpisodeTally, msg: EpisodeEvent) -> None:
+        if ep.result != "running" or msg.kind not in ENDS:
+            return
+        ep.result, ep.success, ep.step = msg.kind, bool(msg.detail.get("success", False)), max(ep.step, msg.step)
+        ep.picked = msg.detail.get("picked_direction") or msg.detail.get("picked")
+        self.say(f"episode {len(self.episodes)} {msg.kind} at step {msg.step}"
+                 + (f", picked {ep.picked}" if ep.picked else "") + " — n: next episode, q: quit")
 
     def status_line(self) -> str:
         ep = self.current
@@ -260,15 +271,12 @@ class Session:
 
     def finish(self) -> None:
         """End a running episode (it counts as stopped) and take in what is still arriving."""
-        if self.current is not None and self.current.result == "running":
-            try:
-                self._command("stop")
-            except RuntimeError as exc:
-                self.say(f"[steer] {exc}")
-            deadline = time.monotonic() + 2.0
-            while self.current.result == "running" and time.monotonic() < deadline:
-                time.sleep(0.05)
-                self.pump()
+        self.pump()
+        try:
+            self.stop()
+        except RuntimeError as exc:
+            self.say(f"[steer] {exc}")
+        time.sleep(0.3)  # the last trace comes on the policy's next tick
         self.pump()
         for s in self._subs:
             s.undeclare()

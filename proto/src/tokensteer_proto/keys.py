@@ -94,6 +94,10 @@ class Keys:
         """CameraFrames for viewers (pub/sub, a few Hz)."""
         return f"{self.prefix}/sim/cameras"
 
+    def bench(self, name: str) -> str:
+        """Raw traffic of a benchmark (e.g. a Zenoh ping-pong next to the services)."""
+        return f"{self.prefix}/bench/{name}"
+
     # every service
     def alive(self, service: str = "*", instance: str = "*") -> str:
         """Liveliness token of a running service."""

@@ -1,0 +1,225 @@
+"""Key press -> first steered action executed, with and without the sim's interrupt, on the
+embedded policy; and the steering path against a raw Zenoh ping-pong measured in the same run.
+
+    uv run python benchmarks/bench_steer_latency.py [--presses 15] [--out runs/bench/steer_latency.json]
+
+The deployment is `tokensteer steer`'s (router, intent with the keyboard plugin reading a FIFO,
+kinematics, the embedded policy, the sim at 15 Hz wall clock), without the view. Keys are
+written into the keyboard plugin's FIFO exactly as `tokensteer steer` forwards them: an arrow
+held for 1.2 s (auto-repeat every 33 ms), then space (release), then a pause of 0.7-1.5 s so
+presses fall at every phase of the chunk cycle. Directions alternate forward/back so the arm
+stays in the workspace. Measured per press, all on this machine's wall clock:
+- key -> first steered action: the key's write into the FIFO -> the stamp of the first RobotState
+  whose executed action came from a chunk steered in the pressed direction;
+- steering path: the RawIntentSample's stamp (the intent service has the sample) -> the first
+  SteeringTokens of that direction arriving at this process, a client of the same router as the
+  policy (same hops: intent -> router -> kinematics -> router -> here);
+- key -> tokens: the key's write -> the same arrival;
+- raw Zenoh round trip: 1 KiB bytes to an echo process and back through the same router, no
+  codec, interleaved with the presses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import random
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from tokensteer.demo import policy_environment
+from tokensteer.launcher import Launcher, client_settings, state_dir
+from tokensteer.steer import KeyPipe, SteerOptions, steer_definitions
+from tokensteer_proto import codec
+from tokensteer_proto.keys import Keys
+from tokensteer_proto.messages import (DecodeTrace, EpisodeCommand, EpisodeEvent, PolicySpec, RawIntentSample, RobotState,
+                                      SteeringTokens)
+
+ARROWS = {"forward": b"\x1b[A", "back": b"\x1b[B"}
+
+
+def echo(router: str, namespace: str) -> None:
+    """The ping-pong's other end: every ping is put back, bytes untouched."""
+    keys = Keys(namespace)
+    with zenoh.open(client_settings([router]).to_config()) as s:
+        pong = s.declare_publisher(keys.bench("pong"))
+        s.declare_subscriber(keys.bench("ping"), lambda x: pong.put(x.payload.to_bytes()))
+        threading.Event().wait()
+
+
+class Probe:
+    """Everything this process hears, stamped on arrival (the Zenoh callback only enqueues)."""
+
+    def __init__(self, z: zenoh.Session, keys: Keys) -> None:
+        self.keys = keys
+        self.states: list[RobotState] = []
+        self.tokens: list[tuple[float, SteeringTokens]] = []
+        self.raw: list[RawIntentSample] = []
+        self.traces: list[DecodeTrace] = []
+        self.ends: list[EpisodeEvent] = []
+        self._q: queue.Queue[tuple[float, str, bytes]] = queue.Queue()
+        self.pongs: queue.Queue[float] = queue.Queue()
+        put = lambda s: self._q.put((time.time(), str(s.key_expr), s.payload.to_bytes()))  # noqa: E731
+        self._subs = [z.declare_subscriber(k, put) for k in (keys.robot_state, keys.steering_tokens, keys.intent_raw("*"),
+                                                             keys.policy_trace, keys.sim_events)]
+        self._subs.append(z.declare_subscriber(keys.bench("pong"), lambda s: self.pongs.put(time.perf_counter())))
+        self.ping = z.declare_publisher(keys.bench("ping"))
+
+    def pump(self) -> None:
+        while not self._q.empty():
+            at, key, payload = self._q.get()
+            if key == self.keys.robot_state:
+                self.states.append(codec.decode(payload, RobotState))
+            elif key == self.keys.steering_tokens:
+                self.tokens.append((at, codec.decode(payload, SteeringTokens)))
+            elif key == self.keys.policy_trace:
+                self.traces.append(codec.decode(payload, DecodeTrace))
+            elif key == self.keys.sim_events:
+                ev = codec.decode(payload, EpisodeEvent)
+                if ev.kind in ("success", "timeout", "stopped", "error"):
+                    self.ends.append(ev)
+            else:
+                self.raw.append(codec.decode(payload, RawIntentSample))
+
+    def round_trip(self, payload: bytes = bytes(1024)) -> float:
+        t0 = time.perf_counter()
+        self.ping.put(payload)
+        return self.pongs.get(timeout=5.0) - t0
+
+
+def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_timeout_s: float) -> dict:
+    options = SteerOptions(interrupt=interrupt, viewer="none", max_steps=100_000)
+    namespace = f"bench-steer-{uuid.uuid4().hex[:8]}"
+    run_dir = state_dir() / "runs" / namespace
+    run_dir.mkdir(parents=True, exist_ok=True)
+    pipe = KeyPipe(run_dir / "keys.fifo")
+    policy_env, _ = policy_environment()
+    # a longer chunk deadline than the sim's 0.5 s: on a loaded CPU a decode can take longer, and then
+    # nothing would execute at all; the decode time is reported next to the latencies
+    extra = {"sim": {"TOKENSTEER_CHUNK_TIMEOUT_S": str(chunk_timeout_s)},
+             "policy": {"TOKENSTEER_INFER_MAX_WAIT_S": str(chunk_timeout_s * 0.6)}}
+    defs = [replace(d, environment={**d.environment, **extra.get(d.name, {})})
+            for d in steer_definitions(options, pipe.path, policy_env, run_dir) if d.name != "view"]
+    launcher = Launcher(defs, namespace=namespace, startup_timeout_s=300, report=lambda line: None)
+    echo_proc = None
+    try:
+        launcher.start()
+        echo_proc = subprocess.Popen([sys.executable, __file__, "--echo", launcher.router_endpoints[0], namespace])
+        with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as z:
+            keys = launcher.keys
+            probe = Probe(z, keys)
+            while not any(r.ok for r in z.get(keys.policy_spec, timeout=2.0)):
+                pass
+            def start(seed: int) -> None:
+                cmd = EpisodeCommand.now("bench", seed + 1, action="start", task="block_bowl", seed=seed, max_steps=100_000)
+                reply = next(iter(z.get(keys.sim_episode, payload=codec.encode(cmd), timeout=30)))
+                assert reply.ok is not None, reply.err.payload.to_string()
+
+            start(0)
+            for _ in range(50):  # the echo is up when it answers
+                try:
+                    probe.round_trip()
+                    break
+                except queue.Empty:
+                    continue
+            time.sleep(2.0)
+            rows, rtts, episodes_ended = [], [], 0
+            for i in range(presses):
+                direction = "forward" if i % 2 == 0 else "back"
+                probe.pump()
+                if len(probe.ends) > episodes_ended:  # the policy finished the task (or it timed out): a new one
+                    episodes_ended = len(probe.ends)
+                    start(i + 1)
+                    time.sleep(1.0)
+                time.sleep(rng.uniform(0.7, 1.5))
+                rtts += [probe.round_trip() for _ in range(5)]
+                key_at = time.time()
+                end = key_at + 1.2
+                while time.time() < end:  # held: first press, then the terminal's auto-repeat
+                    pipe.write(ARROWS[direction])
+                    time.sleep(0.033)
+                pipe.write(b" ")
+                time.sleep(1.0)
+                probe.pump()
+                act = next((s.stamp for s in probe.states if s.stamp >= key_at and s.steered and s.direction == direction), None)
+                tok = next((at for at, t in probe.tokens if at >= key_at and t.direction == direction), None)
+                raw = next((r.stamp for r in probe.raw if r.stamp >= key_at and r.direction == direction), None)
+                since = [st for st in probe.states if st.stamp >= key_at]
+                forced = [int(t.forced.sum()) for t in probe.traces if t.stamp >= key_at]
+                row = {"states": len(since), "steered_states": sum(st.steered for st in since),
+                       "holding": sum(st.holding for st in since), "forced_per_chunk": forced,
+                       "direction": direction, "key_to_action_ms": None if act is None else (act - key_at) * 1e3,
+                       "key_to_tokens_ms": None if tok is None else (tok - key_at) * 1e3,
+                       "sample_to_tokens_ms": None if tok is None or raw is None else (tok - raw) * 1e3}
+                rows.append(row)
+                report(f"  interrupt={interrupt} press {i + 1}/{presses} {direction}: " +
+                       ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items() if k != "direction"))
+            spec = codec.decode(next(iter(z.get(keys.policy_spec, timeout=5.0))).ok.payload.to_bytes(), PolicySpec)
+            return {"interrupt": interrupt, "presses": rows, "raw_round_trip_ms": [r * 1e3 for r in rtts],
+                    "decode_ms": [t.total_ms for t in probe.traces], "episodes": len(probe.ends) + 1,
+                    "execute_steps": spec.execute_steps, "spec_version": spec.spec_version}
+    finally:
+        if echo_proc is not None:
+            echo_proc.terminate()
+            echo_proc.wait(timeout=10)
+        launcher.stop()
+        pipe.close()
+
+
+def percentiles(values: list[float | None]) -> dict:
+    v = np.array([x for x in values if x is not None])
+    if not len(v):
+        return {"n": 0}
+    return {"n": int(len(v)), "missed": len(values) - int(len(v)), "p50": round(float(np.percentile(v, 50)), 2),
+            "p95": round(float(np.percentile(v, 95)), 2), "min": round(float(v.min()), 2), "max": round(float(v.max()), 2)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--presses", type=int, default=15)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chunk-timeout", type=float, default=2.0, help="The sim's chunk deadline (s).")
+    ap.add_argument("--out", type=Path, default=Path("runs/bench/steer_latency.json"))
+    ap.add_argument("--echo", nargs=2, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.echo:
+        echo(*a.echo)
+        return
+    rng = random.Random(a.seed)
+    runs = [measure(interrupt, a.presses, rng, print, a.chunk_timeout) for interrupt in (True, False)]
+    import os
+
+    result = {"machine": f"this 2-core CPU box, shared load (load average at the end {os.getloadavg()[0]:.1f})",
+              "chunk_timeout_s": a.chunk_timeout, "runs": []}
+    for run in runs:
+        rtt = percentiles(run["raw_round_trip_ms"])
+        path = percentiles([r["sample_to_tokens_ms"] for r in run["presses"]])
+        result["runs"].append({
+            "interrupt": run["interrupt"], "execute_steps": run["execute_steps"],
+            "key_to_first_steered_action_ms": percentiles([r["key_to_action_ms"] for r in run["presses"]]),
+            "key_to_tokens_ms": percentiles([r["key_to_tokens_ms"] for r in run["presses"]]),
+            "sample_to_tokens_ms": path, "raw_zenoh_round_trip_ms": rtt,
+            "policy_decode_ms": percentiles(run["decode_ms"]), "episodes": run["episodes"],
+            "steering_path_over_round_trip": round(path["p50"] / rtt["p50"], 1) if path.get("n") and rtt.get("n") else None,
+            "presses": run["presses"]})
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(result, indent=2))
+    for r in result["runs"]:
+        print(f"interrupt={r['interrupt']} (execute {r['execute_steps']} a chunk): key -> first steered action "
+              f"{r['key_to_first_steered_action_ms']}; sample -> tokens {r['sample_to_tokens_ms']}; "
+              f"raw round trip {r['raw_zenoh_round_trip_ms']}; path / round trip (p50) {r['steering_path_over_round_trip']}x; "
+              f"policy decode {r['policy_decode_ms']}")
+    print(f"written to {a.out}")
+
+
+if __name__ == "__main__":
+    main()
