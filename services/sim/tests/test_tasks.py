@@ -80,3 +80,16 @@ def test_pick_path_efficiency_is_measured_from_the_start_to_the_lift() -> None:
         # level transit then descent: an L-shaped approach, between a straight line and a detour
         assert 0.45 < info["pick_path_efficiency"] < 0.9
         assert info["pick_path_efficiency"] > info["path_efficiency"]  # the whole episode also carries to the bowl
+
+
+def test_the_bowl_is_directly_under_the_gripper_and_the_blocks_equally_far() -> None:
+    """The paper's injection-window layout: steering 'left' points straight at the left block."""
+    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, RING
+
+    with SimEnv("block_bowl", render=False) as env:
+        env.reset(0)
+        tool = env.physics.tool_pos[:2]
+        assert np.linalg.norm(tool - BOWL_CENTRE) < 0.005
+        for direction, block in env.task.block_in.items():
+            d = env.physics.data.body(block).xpos[:2] - tool
+            assert abs(np.linalg.norm(d) - RING) < 0.04, direction

@@ -17,8 +17,9 @@ CUBE = (0.0225, 0.0225, 0.0225)
 BAR = (0.045, 0.02, 0.02)
 """Rectangular block half sizes: 9 cm long, 4 cm square section."""
 BOWL_RADIUS, BOWL_HEIGHT = 0.07, 0.05
-BOWL_CENTRE = np.array([0.49, 0.0])
-"""Under the gripper at HOME_Q."""
+BOWL_CENTRE = np.array([0.449, 0.0])
+"""Directly under the tool at HOME_Q (the paper's layout), so the four blocks are equally far from
+the start and a steering direction points straight at its block."""
 RING = 0.15
 DIRECTIONS = {"forward": (1, 0), "back": (-1, 0), "left": (0, 1), "right": (0, -1)}
 
