@@ -164,3 +164,17 @@ def test_collect_stops_cleanly_on_request_with_a_loadable_dataset(tmp_path):
     assert "[collect] stopped on request" in kept and 2 <= n < 50
     demos = load_demos(root)
     assert len(set(demos.episode.tolist())) == n and len(demos.episodes) == n
+
+
+def test_load_demos_keeps_only_the_chosen_tasks(tmp_path):
+    from tokensteer.embedded.collect import CollectConfig, collect
+    from tokensteer.embedded.data import load_demos
+
+    collect(CollectConfig(root=tmp_path / "d", episodes={"block_bowl": 1, "scattered_blocks": 2}, image_size=16))
+    everything = load_demos(tmp_path / "d")
+    scattered = load_demos(tmp_path / "d", tasks=("scattered_blocks",))
+    assert {e["task"] for e in scattered.episodes} == {"scattered_blocks"} and len(scattered.episodes) == 2
+    keep = np.isin(everything.episode, [e["episode_index"] for e in everything.episodes if e["task"] == "scattered_blocks"])
+    np.testing.assert_array_equal(scattered.action, everything.action[keep])
+    np.testing.assert_array_equal(scattered.wrist, everything.wrist[keep])
+    assert scattered.instruction == [i for i, k in zip(everything.instruction, keep) if k]

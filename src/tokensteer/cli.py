@@ -217,6 +217,7 @@ def train(
     data: Annotated[str, typer.Option(help="Dataset directory written by `tokensteer collect` (several: comma-separated).")] = "runs/demos",
     out: Annotated[Path, typer.Option(help="Run directory; an existing one is resumed.")] = Path("runs/train"),
     seed: Annotated[int, typer.Option(help="Seed (weights, split, batches).")] = 0,
+    tasks: Annotated[Optional[str], typer.Option(help="Comma-separated tasks to train on (default: every episode of the datasets).")] = None,
     steps: Annotated[int, typer.Option(help="Optimiser steps (the cosine schedule spans them).")] = 8000,
     batch_size: Annotated[int, typer.Option(help="Frames per step.")] = 32,
     lr: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 1e-3,
@@ -236,7 +237,7 @@ def train(
     """Fit the FAST tokenizer and train the tiny pi0-FAST on the demonstrations (resumable)."""
     from .embedded.train import TrainConfig, train as run_train
 
-    cfg = TrainConfig(data=data, out=out, seed=seed, steps=steps, batch_size=batch_size, lr=lr, eval_every=eval_every,
+    cfg = TrainConfig(data=data, out=out, seed=seed, tasks=tuple(t.strip() for t in tasks.split(",")) if tasks else None, steps=steps, batch_size=batch_size, lr=lr, eval_every=eval_every,
                       patience=patience, fast_vocab=fast_vocab, width=width, depth=depth, mlp_dim=mlp_dim,
                       patch_size=patch_size, shift=shift, threads=threads,
                       time_budget_s=None if minutes is None else minutes * 60, init_from=init_from, warmup=warmup)

@@ -54,46 +54,60 @@ class Demos:
         return out
 
 
-def _decode_png_column(table, key: str, out: np.ndarray) -> None:
-    """Decode one PNG image column straight into `out` (no intermediate stack: datasets of
+def _decode_png_column(table, key: str, rows: np.ndarray, out: np.ndarray) -> None:
+    """Decode one PNG image column's `rows` straight into `out` (no intermediate stack: datasets of
     hundreds of thousands of frames must fit in memory once, not twice)."""
     from PIL import Image
 
     col = table.column(key).combine_chunks().field("bytes")
-    for i in range(len(col)):
-        out[i] = np.asarray(Image.open(io.BytesIO(col[i].as_py())).convert("RGB"))
+    for i, row in enumerate(rows):
+        out[i] = np.asarray(Image.open(io.BytesIO(col[int(row)].as_py())).convert("RGB"))
 
 
-def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos") -> Demos:
+def _sidecar(root: Path) -> list[dict]:
+    side = root / EPISODES_FILE
+    return [json.loads(line) for line in side.read_text().splitlines() if line.strip()] if side.is_file() else []
+
+
+def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos", tasks: tuple[str, ...] | None = None) -> Demos:
     """Read datasets written by `collect` through LeRobot's own reader; `root` may list several
-    dataset directories separated by commas (their episodes are concatenated, renumbered)."""
+    dataset directories separated by commas (their episodes are concatenated, renumbered).
+    With `tasks`, only those tasks' episodes are kept (by the collector's sidecar file)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     roots = [Path(r.strip()) for r in str(root).split(",") if r.strip()]
     datasets = [LeRobotDataset(repo_id, root=r) for r in roots]
     tables = [ds.hf_dataset.data for ds in datasets]
-    n = sum(t.num_rows for t in tables)
+    sidecars = [_sidecar(r) for r in roots]
+    if tasks is not None and not all(sidecars):
+        raise ValueError(f"filtering by task needs every dataset's {EPISODES_FILE}")
+    keep_rows = []
+    for table, side in zip(tables, sidecars):
+        ep = table.column("episode_index").to_numpy()
+        if tasks is None:
+            keep_rows.append(np.arange(len(ep)))
+        else:
+            wanted = [int(e["episode_index"]) for e in side if e["task"] in tasks]
+            keep_rows.append(np.flatnonzero(np.isin(ep, wanted)))
+    n = sum(len(k) for k in keep_rows)
     size = datasets[0].meta.features[IMAGE_KEYS[0]]["shape"][0]
     exterior = np.empty((n, size, size, 3), dtype=np.uint8)
     wrist = np.empty_like(exterior)
     state, action, episode, instruction, episodes = [], [], [], [], []
     row, offset = 0, 0
-    for r, ds, table in zip(roots, datasets, tables):
-        rows = slice(row, row + table.num_rows)
-        _decode_png_column(table, IMAGE_KEYS[0], exterior[rows])
-        _decode_png_column(table, IMAGE_KEYS[1], wrist[rows])
-        state.append(np.asarray(table.column(STATE_KEY).to_pylist(), dtype=np.float32))
-        action.append(np.asarray(table.column(ACTION_KEY).to_pylist(), dtype=np.float32))
+    for ds, table, side, rows in zip(datasets, tables, sidecars, keep_rows):
+        out = slice(row, row + len(rows))
+        _decode_png_column(table, IMAGE_KEYS[0], rows, exterior[out])
+        _decode_png_column(table, IMAGE_KEYS[1], rows, wrist[out])
+        state.append(np.asarray(table.column(STATE_KEY).take(rows).to_pylist(), dtype=np.float32).reshape(-1, 8))
+        action.append(np.asarray(table.column(ACTION_KEY).take(rows).to_pylist(), dtype=np.float32).reshape(-1, 8))
         ep = table.column("episode_index").to_numpy()
-        episode.append(ep + offset)
-        tasks = {int(i): str(name) for name, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
-        instruction += [tasks[int(i)] for i in table.column("task_index").to_numpy()]
-        side = r / EPISODES_FILE
-        for line in side.read_text().splitlines() if side.is_file() else []:
-            if line.strip():
-                e = json.loads(line)
-                episodes.append({**e, "episode_index": int(e["episode_index"]) + offset})
-        row += table.num_rows
+        episode.append(ep[rows] + offset)
+        names = {int(i): str(name) for name, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
+        instruction += [names[int(i)] for i in table.column("task_index").to_numpy()[rows]]
+        kept = set(ep[rows].tolist())
+        episodes += [{**e, "episode_index": int(e["episode_index"]) + offset} for e in side if int(e["episode_index"]) in kept]
+        row += len(rows)
         offset += int(ep.max()) + 1
     return Demos(exterior=exterior, wrist=wrist, state=np.concatenate(state), action=np.concatenate(action),
                  episode=np.concatenate(episode), instruction=instruction, episodes=episodes)

@@ -38,6 +38,8 @@ class TrainConfig:
     out: Path
     """Run directory (resumes when it holds `last.pt`)."""
     seed: int = 0
+    tasks: tuple[str, ...] | None = None
+    """Train only on these tasks' episodes (default: every episode of the datasets)."""
     steps: int = 8000
     batch_size: int = 32
     lr: float = 1e-3
@@ -280,9 +282,9 @@ def _write_config(cfg: TrainConfig, out: Path, resume: bool) -> None:
     """Record the run's config; a resume must keep what shapes the data, model and split."""
     if resume:
         saved = json.loads((out / "config.json").read_text())
-        for key in ("data", "seed", "fast_vocab", "width", "depth", "patch_size", "vocab_size"):
-            if str(saved[key]) != str(getattr(cfg, key)):
-                raise ValueError(f"{out} was started with {key}={saved[key]}, not {getattr(cfg, key)}")
+        for key in ("data", "tasks", "seed", "fast_vocab", "width", "depth", "patch_size", "vocab_size"):
+            if str(saved.get(key)) != str(getattr(cfg, key)):
+                raise ValueError(f"{out} was started with {key}={saved.get(key)}, not {getattr(cfg, key)}")
     else:
         (out / "config.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}, indent=2))
 
@@ -337,7 +339,7 @@ def prepare(cfg: TrainConfig, report=print) -> Run:
     resume = (out / "last.pt").is_file()
     warm = not resume and cfg.init_from is not None
     _write_config(cfg, out, resume)
-    demos = load_demos(cfg.data)
+    demos = load_demos(cfg.data, tasks=cfg.tasks)
     chunks = demos.chunks(HORIZON)
     if warm:
         _copy_policy_files(Path(cfg.init_from), out)
