@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -178,3 +180,12 @@ def test_load_demos_keeps_only_the_chosen_tasks(tmp_path):
     np.testing.assert_array_equal(scattered.action, everything.action[keep])
     np.testing.assert_array_equal(scattered.wrist, everything.wrist[keep])
     assert scattered.instruction == [i for i, k in zip(everything.instruction, keep) if k]
+    per_dataset = load_demos(f"{tmp_path / 'd'}:scattered_blocks")
+    np.testing.assert_array_equal(per_dataset.action, scattered.action)
+    assert len(load_demos(f"{tmp_path / 'd'},{tmp_path / 'd'}:block_bowl").episodes) == 4
+
+
+def test_sources_name_a_dataset_and_optionally_some_of_its_tasks():
+    from tokensteer.embedded.data import parse_sources
+
+    assert parse_sources("runs/a, runs/b:drawer+sponge_swap") == [(Path("runs/a"), None), (Path("runs/b"), ("drawer", "sponge_swap"))]

@@ -214,7 +214,7 @@ def collect(
 
 @app.command()
 def train(
-    data: Annotated[str, typer.Option(help="Dataset directory written by `tokensteer collect` (several: comma-separated).")] = "runs/demos",
+    data: Annotated[str, typer.Option(help="Dataset directory written by `tokensteer collect` (several: comma-separated; `DIR:task+task` keeps only those tasks of DIR).")] = "runs/demos",
     out: Annotated[Path, typer.Option(help="Run directory; an existing one is resumed.")] = Path("runs/train"),
     seed: Annotated[int, typer.Option(help="Seed (weights, split, batches).")] = 0,
     tasks: Annotated[Optional[str], typer.Option(help="Comma-separated tasks to train on (default: every episode of the datasets).")] = None,

@@ -69,25 +69,44 @@ def _sidecar(root: Path) -> list[dict]:
     return [json.loads(line) for line in side.read_text().splitlines() if line.strip()] if side.is_file() else []
 
 
+def parse_sources(root: str | Path) -> list[tuple[Path, tuple[str, ...] | None]]:
+    """`DIR[:task+task...],...` -> [(DIR, tasks or None)]: several datasets, each optionally limited
+    to some of its tasks (e.g. `runs/a,runs/b:drawer+sponge_swap`)."""
+    sources = []
+    for entry in (e.strip() for e in str(root).split(",")):
+        if not entry:
+            continue
+        path, sep, only = entry.rpartition(":")
+        if sep and path and only and all(t.replace("_", "").isalnum() for t in only.split("+")):
+            sources.append((Path(path), tuple(only.split("+"))))
+        else:
+            sources.append((Path(entry), None))
+    return sources
+
+
 def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos", tasks: tuple[str, ...] | None = None) -> Demos:
     """Read datasets written by `collect` through LeRobot's own reader; `root` may list several
-    dataset directories separated by commas (their episodes are concatenated, renumbered).
-    With `tasks`, only those tasks' episodes are kept (by the collector's sidecar file)."""
+    dataset directories separated by commas (their episodes are concatenated, renumbered), each
+    optionally followed by `:task+task` to keep only those of its tasks (see `parse_sources`).
+    With `tasks`, only those tasks' episodes are kept from every dataset (by the collector's
+    sidecar file)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    roots = [Path(r.strip()) for r in str(root).split(",") if r.strip()]
+    sources = parse_sources(root)
+    roots = [r for r, _ in sources]
     datasets = [LeRobotDataset(repo_id, root=r) for r in roots]
     tables = [ds.hf_dataset.data for ds in datasets]
     sidecars = [_sidecar(r) for r in roots]
-    if tasks is not None and not all(sidecars):
-        raise ValueError(f"filtering by task needs every dataset's {EPISODES_FILE}")
+    wanted_tasks = [_intersect(tasks, only) for _, only in sources]
+    if any(w is not None and not side for w, side in zip(wanted_tasks, sidecars)):
+        raise ValueError(f"filtering by task needs the dataset's {EPISODES_FILE}")
     keep_rows = []
-    for table, side in zip(tables, sidecars):
+    for table, side, wanted_task in zip(tables, sidecars, wanted_tasks):
         ep = table.column("episode_index").to_numpy()
-        if tasks is None:
+        if wanted_task is None:
             keep_rows.append(np.arange(len(ep)))
         else:
-            wanted = [int(e["episode_index"]) for e in side if e["task"] in tasks]
+            wanted = [int(e["episode_index"]) for e in side if e["task"] in wanted_task]
             keep_rows.append(np.flatnonzero(np.isin(ep, wanted)))
     n = sum(len(k) for k in keep_rows)
     size = datasets[0].meta.features[IMAGE_KEYS[0]]["shape"][0]
@@ -111,6 +130,12 @@ def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos", tas
         offset += int(ep.max()) + 1
     return Demos(exterior=exterior, wrist=wrist, state=np.concatenate(state), action=np.concatenate(action),
                  episode=np.concatenate(episode), instruction=instruction, episodes=episodes)
+
+
+def _intersect(a: tuple[str, ...] | None, b: tuple[str, ...] | None) -> tuple[str, ...] | None:
+    if a is None or b is None:
+        return a if b is None else b
+    return tuple(t for t in a if t in b)
 
 
 def quantile_stats(x: np.ndarray) -> dict[str, list[float]]:
