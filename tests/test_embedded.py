@@ -152,7 +152,7 @@ def test_collect_stops_cleanly_on_request_with_a_loadable_dataset(tmp_path):
     kept: list[str] = []
 
     def stop_after_two_episodes():  # a person pressing Ctrl-C mid-run
-        side = root / EPISODES_FILE
+        side = root / "shard-0000" / EPISODES_FILE
         while not stop.is_set():
             if side.is_file() and len(side.read_text().splitlines()) >= 2:
                 stop.set()
@@ -166,6 +166,33 @@ def test_collect_stops_cleanly_on_request_with_a_loadable_dataset(tmp_path):
     assert "[collect] stopped on request" in kept and 2 <= n < 50
     demos = load_demos(root)
     assert len(set(demos.episode.tolist())) == n and len(demos.episodes) == n
+
+
+def test_an_interrupted_collection_resumes_with_the_same_episodes(tmp_path):
+    """A kill mid-shard costs that shard only: the same command again keeps the finished shards and
+    records the rest, ending with the seeds an uninterrupted run keeps."""
+    import json
+
+    from tokensteer.embedded.collect import EPISODES_FILE, CollectConfig, collect
+    from tokensteer.embedded.data import load_demos
+
+    def config(root, n):
+        return CollectConfig(root=root, episodes={"scattered_blocks": n}, image_size=16, shard_episodes=2)
+
+    def seeds(root):
+        return [json.loads(line)["seed"] for d in sorted(root.glob("shard-*")) for line in (d / EPISODES_FILE).read_text().splitlines()]
+
+    collect(config(tmp_path / "once", 4))
+    cut = tmp_path / "cut"
+    collect(config(cut, 2))
+    (cut / "shard-0001" / "data").mkdir(parents=True)  # what a kill leaves: a shard LeRobot never finalised
+    logs: list[str] = []
+    collect(config(cut, 4), report=logs.append)
+    assert any("removing shard-0001" in line for line in logs)
+    assert seeds(cut) == seeds(tmp_path / "once") and len(set(seeds(cut))) == 4
+    assert len(load_demos(cut).episodes) == 4
+    with pytest.raises(ValueError, match="image_size"):
+        collect(CollectConfig(root=cut, episodes={"scattered_blocks": 5}, image_size=24))
 
 
 def test_load_demos_keeps_only_the_chosen_tasks(tmp_path):

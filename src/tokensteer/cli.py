@@ -187,7 +187,7 @@ def router(listen: Annotated[str, typer.Option(help="Endpoint to listen on.")] =
 
 @app.command()
 def collect(
-    root: Annotated[Path, typer.Option(help="Dataset directory to create (must not exist).")] = Path("runs/demos"),
+    root: Annotated[Path, typer.Option(help="Collection directory: new, or an interrupted collection of the same settings to resume.")] = Path("runs/demos"),
     block_bowl: Annotated[int, typer.Option(help="Successful block_bowl episodes (expert picks a random block).")] = 250,
     language_blocks: Annotated[int, typer.Option(help="Successful language_blocks episodes.")] = 200,
     scattered_blocks: Annotated[int, typer.Option(help="Successful scattered_blocks episodes.")] = 50,
@@ -198,15 +198,16 @@ def collect(
     minutes: Annotated[Optional[float], typer.Option(help="Stop cleanly after this many minutes.")] = None,
     seed_base: Annotated[int, typer.Option(help="First demonstration seed (use a new base for an extra dataset).")] = 1_000_000,
     push_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that start with an approach push toward the expert's block.")] = 0.0,
+    shard_episodes: Annotated[int, typer.Option(help="Episodes per shard (one LeRobot dataset each; an interruption loses at most one).")] = 200,
 ) -> None:
-    """Record scripted-expert demonstrations (perturbed, relabelled) as a LeRobotDataset."""
+    """Record scripted-expert demonstrations (perturbed, relabelled) as LeRobot datasets; the same command resumes an interrupted run."""
     from .embedded.collect import CollectConfig, collect as run_collect
 
     counts = {"block_bowl": block_bowl, "language_blocks": language_blocks, "scattered_blocks": scattered_blocks,
               "drawer": drawer, "sponge_swap": sponge_swap}
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
                         workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
-                        push_prob=push_prob)
+                        push_prob=push_prob, shard_episodes=shard_episodes)
     stop = threading.Event()
     on_stop_signals(stop.set)  # finalise the dataset with what was kept, instead of dying mid-write
     typer.echo(json.dumps(run_collect(cfg, report=typer.echo, stop=stop), indent=2))

@@ -15,6 +15,7 @@ trained on them continues toward whichever block it was pushed at instead of its
 from __future__ import annotations
 
 import json
+import shutil
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -38,7 +39,7 @@ class CollectConfig:
     """What to record."""
 
     root: Path
-    """Dataset directory (must not exist yet)."""
+    """Collection directory: new, or one this config collected into before (then it resumes)."""
     episodes: dict[str, int] = field(default_factory=lambda: {"block_bowl": 250, "language_blocks": 200, "scattered_blocks": 50})
     """Successful episodes per task."""
     image_size: int = 64
@@ -63,6 +64,8 @@ class CollectConfig:
     time_budget_s: float | None = None
     """Stop cleanly (dataset finalised) after this many seconds, whatever has been kept."""
     seed_base: int = TRAIN_SEED_BASE
+    shard_episodes: int = 200
+    """Episodes per shard (one LeRobot dataset each): what an interruption can cost at most."""
     repo_id: str = "tokensteer/embedded_demos"
 
     def __post_init__(self) -> None:
@@ -75,6 +78,8 @@ class CollectConfig:
             raise ValueError("image_size must be within 8..256")
         if any(n < 0 for n in self.noise) or not 0 <= self.noise_corr < 1:
             raise ValueError("noise scales must be >= 0 and noise_corr in [0, 1)")
+        if self.shard_episodes < 1:
+            raise ValueError("shard_episodes must be >= 1")
         if not 0 <= self.push_prob <= 1:
             raise ValueError("push_prob must be within [0, 1]")
         for lo, hi in (self.push_speed, self.push_s):
@@ -237,27 +242,117 @@ class _Scheduler:
         return task, seed
 
 
+SHARD_DONE_FILE = "tokensteer_shard.json"
+"""Written into a shard once LeRobot has finalised it: a shard without it was cut off mid-write."""
+CONFIG_FILE = "tokensteer_collect_config.json"
+_RESUMABLE = ("episodes", "workers", "time_budget_s", "root", "shard_episodes")
+"""Config fields a resumed collection may change; every other one shapes the data and must match."""
+
+
+def dataset_roots(root: str | Path) -> list[Path]:
+    """The LeRobot dataset directories under `root`: itself (one dataset) or a collection's finished shards."""
+    root = Path(root)
+    if (root / "meta" / "info.json").is_file():
+        return [root]
+    shards = [d for d in sorted(root.glob("shard-*")) if (d / SHARD_DONE_FILE).is_file()]
+    if not shards:
+        raise FileNotFoundError(f"{root} is neither a LeRobot dataset nor a collection with finished shards")
+    return shards
+
+
+def _shaping_config(cfg: CollectConfig) -> dict:
+    return {k: v for k, v in json.loads(json.dumps(asdict(cfg), default=str)).items() if k not in _RESUMABLE}
+
+
+def _resume(cfg: CollectConfig, report) -> tuple[dict[str, int], dict[str, int], int]:
+    """Prepare `cfg.root` (new, or an earlier run of the same config): the episodes kept per task,
+    the next seed per task and the next shard number. A shard cut off mid-write is removed."""
+    root = Path(cfg.root)
+    done, next_seed = {t: 0 for t in cfg.episodes}, {}
+    if (root / "meta").exists():
+        raise FileExistsError(f"{root} is a single finished dataset; collect into a new directory")
+    saved = root / CONFIG_FILE
+    if saved.is_file():
+        before, now = json.loads(saved.read_text()), _shaping_config(cfg)
+        changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+        if changed:
+            raise ValueError(f"{root} was collected with other settings ({', '.join(changed)}); use a new directory")
+    elif root.exists() and any(root.iterdir()):
+        raise FileExistsError(f"{root} exists and is not a collection; use a new directory")
+    root.mkdir(parents=True, exist_ok=True)
+    saved.write_text(json.dumps(_shaping_config(cfg), indent=2))
+    shards = sorted(root.glob("shard-*"))
+    for shard in shards:
+        if not (shard / SHARD_DONE_FILE).is_file():
+            report(f"[collect] removing {shard.name}: cut off before it was finalised")
+            shutil.rmtree(shard)
+            continue
+        for line in (shard / EPISODES_FILE).read_text().splitlines():
+            e = json.loads(line)
+            done[e["task"]] = done.get(e["task"], 0) + 1
+            next_seed[e["task"]] = max(next_seed.get(e["task"], 0), int(e["seed"]) + 1)
+    if any(done.values()):
+        report(f"[collect] resuming {root}: kept so far {done}")
+    number = 1 + max((int(d.name.split("-")[1]) for d in shards if d.exists()), default=-1)
+    return done, next_seed, number
+
+
+class _ShardWriter:
+    """Episodes -> LeRobot datasets of `shard_episodes` episodes each, finalised (and marked) as they fill,
+    so an interrupted collection loses at most the shard in hand."""
+
+    def __init__(self, cfg: CollectConfig, number: int) -> None:
+        self.cfg, self.number, self.ds, self.meta, self.count = cfg, number, None, None, 0
+
+    def add(self, ep: Episode) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        if self.ds is None:
+            path = Path(self.cfg.root) / f"shard-{self.number:04d}"
+            self.ds = LeRobotDataset.create(self.cfg.repo_id, FPS, features(self.cfg.image_size), root=path,
+                                            robot_type="panda", use_videos=False, image_writer_threads=0)
+            self.meta = (path / EPISODES_FILE).open("w")
+        for i in range(len(ep.action)):
+            self.ds.add_frame({IMAGE_KEYS[0]: ep.exterior[i], IMAGE_KEYS[1]: ep.wrist[i], STATE_KEY: ep.state[i],
+                               ACTION_KEY: ep.action[i], EXECUTED_KEY: ep.executed[i], "task": ep.instruction})
+        self.ds.save_episode()
+        self.meta.write(json.dumps({"episode_index": self.count, "task": ep.task, "seed": ep.seed,
+                                    "instruction": ep.instruction, **ep.info}) + "\n")
+        self.meta.flush()
+        self.count += 1
+        if self.count >= self.cfg.shard_episodes:
+            self.close()
+
+    def close(self) -> None:
+        if self.ds is None:
+            return
+        self.meta.close()
+        self.ds.finalize()
+        (Path(self.ds.root) / SHARD_DONE_FILE).write_text(json.dumps({"episodes": self.count}))
+        self.ds, self.meta, self.count = None, None, 0
+        self.number += 1
+
+
 def collect(cfg: CollectConfig, report=print, stop: threading.Event | None = None) -> dict:
-    """Record `cfg.episodes` successful episodes per task; returns a summary (counts, time).
+    """Record `cfg.episodes` successful episodes per task into `cfg.root`; returns a summary.
 
-    Setting `stop` (the CLI sets it on SIGTERM / SIGINT) ends the run cleanly after the episode in
-    hand: the dataset is finalised with what has been kept. To extend a dataset, record another one
-    with a new `seed_base` and train on both (`--data a,b`)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+    The episodes go into shards (`shard-0000/`, ... each a LeRobot dataset of `cfg.shard_episodes`
+    episodes). Running the same command again resumes: finished shards are kept, a shard cut off by
+    a kill is removed, and the seeds go on from where the kept episodes stopped. Setting `stop` (the
+    CLI sets it on SIGTERM / SIGINT) ends the run cleanly after the episode in hand, the shard in
+    hand finalised."""
     t0 = time.perf_counter()
-    ds = LeRobotDataset.create(cfg.repo_id, FPS, features(cfg.image_size), root=cfg.root, robot_type="panda",
-                               use_videos=False, image_writer_threads=0)
-    done = {t: 0 for t in cfg.episodes}
+    done, resume_seed, number = _resume(cfg, report)
     tried = {t: 0 for t in cfg.episodes}
     frames = 0
     total = sum(cfg.episodes.values())
     sched = _Scheduler(cfg)
-    meta = (Path(cfg.root) / EPISODES_FILE).open("w")
+    sched.next_seed.update({t: s for t, s in resume_seed.items() if t in sched.next_seed})
+    writer = _ShardWriter(cfg, number)
     pool = ProcessPoolExecutor(cfg.workers) if cfg.workers > 1 else None
     pending: list = []
     try:
-        while sum(done.values()) < total:
+        while sum(done.get(t, 0) for t in cfg.episodes) < total:
             if cfg.time_budget_s is not None and time.perf_counter() - t0 > cfg.time_budget_s:
                 report(f"[collect] time budget of {cfg.time_budget_s:.0f} s reached")
                 break
@@ -279,24 +374,17 @@ def collect(cfg: CollectConfig, report=print, stop: threading.Event | None = Non
                 raise RuntimeError(f"the {task} expert fails too often under the perturbations ({done[task]}/{tried[task]})")
             if ep is None:
                 continue
-            for i in range(len(ep.action)):
-                ds.add_frame({IMAGE_KEYS[0]: ep.exterior[i], IMAGE_KEYS[1]: ep.wrist[i], STATE_KEY: ep.state[i],
-                              ACTION_KEY: ep.action[i], EXECUTED_KEY: ep.executed[i], "task": ep.instruction})
-            ds.save_episode()
+            writer.add(ep)
             frames += len(ep.action)
-            meta.write(json.dumps({"episode_index": sum(done.values()), "task": ep.task, "seed": ep.seed,
-                                   "instruction": ep.instruction, **ep.info}) + "\n")
-            meta.flush()
             done[ep.task] += 1
-            n = sum(done.values())
+            n = sum(done.get(t, 0) for t in cfg.episodes)
             if n % 25 == 0 or n == total:
                 report(f"[collect] {n}/{total} episodes, {frames} frames, {time.perf_counter() - t0:.0f} s, kept {done}, tried {tried}")
     finally:
-        meta.close()
-        ds.finalize()
+        writer.close()
         if pool:
             pool.shutdown(cancel_futures=True)
     summary = {"episodes": done, "tried": tried, "frames": frames, "seconds": round(time.perf_counter() - t0, 1),
-               "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
+               "config": json.loads(json.dumps(asdict(cfg), default=str))}
     (Path(cfg.root) / "tokensteer_collect.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .collect import ACTION_KEY, EPISODES_FILE, IMAGE_KEYS, STATE_KEY
+from .collect import ACTION_KEY, EPISODES_FILE, IMAGE_KEYS, STATE_KEY, dataset_roots
 
 
 @dataclass
@@ -86,13 +86,13 @@ def parse_sources(root: str | Path) -> list[tuple[Path, tuple[str, ...] | None]]
 
 def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos", tasks: tuple[str, ...] | None = None) -> Demos:
     """Read datasets written by `collect` through LeRobot's own reader; `root` may list several
-    dataset directories separated by commas (their episodes are concatenated, renumbered), each
+    dataset or collection directories separated by commas (their episodes are concatenated, renumbered), each
     optionally followed by `:task+task` to keep only those of its tasks (see `parse_sources`).
     With `tasks`, only those tasks' episodes are kept from every dataset (by the collector's
     sidecar file)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    sources = parse_sources(root)
+    sources = [(d, only) for r, only in parse_sources(root) for d in dataset_roots(r)]
     roots = [r for r, _ in sources]
     datasets = [LeRobotDataset(repo_id, root=r) for r in roots]
     tables = [ds.hf_dataset.data for ds in datasets]
