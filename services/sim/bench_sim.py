@@ -14,11 +14,12 @@ import time
 
 import numpy as np
 
+from tokensteer_proto.robot import CONTROL_HZ
 from tokensteer_sim import GL_BACKEND
 from tokensteer_sim.env import SimEnv
 from tokensteer_sim.scene import CONTROL_SUBSTEPS
 
-CONTROL_DT = 1.0 / 15.0
+CONTROL_DT = 1.0 / CONTROL_HZ
 
 
 def _expert_actions(env: SimEnv, seed: int, steps: int) -> list[np.ndarray]:

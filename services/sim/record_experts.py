@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tokensteer_proto.robot import CONTROL_HZ
 from tokensteer_sim.env import SimEnv
 from tokensteer_sim.recorder import StepRecord, features, frame_dict
 
@@ -34,7 +35,7 @@ def main() -> int:
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create(repo_id=args.repo_id or args.task, fps=15, features=features(args.size, args.size),
+    ds = LeRobotDataset.create(repo_id=args.repo_id or args.task, fps=int(CONTROL_HZ), features=features(args.size, args.size),
                                root=args.root, robot_type="franka_panda_2f85_sim", use_videos=False)
     env = SimEnv(args.task, width=args.size, height=args.size)
     kept = failed = 0

@@ -24,6 +24,7 @@ from tokensteer_proto import codec
 from tokensteer_proto.errors import DecodeError
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent, RobotState, SteeringControl
+from tokensteer_proto.robot import CONTROL_HZ
 
 from .definitions import ServiceDefinition, load_definitions
 from .launcher import Launcher, client_settings
@@ -116,7 +117,7 @@ def watch_episode(session: zenoh.Session, keys: Keys, options: DemoOptions, repo
            f"{d.get('execute_steps')} actions a chunk; steering {options.direction} at {options.magnitude} m/s for "
            f"{options.steer_s} s, window b={options.window_start} w={options.window_width}")
     result = DemoResult()
-    deadline = time.monotonic() + options.max_steps / 15.0 * 4 + 120
+    deadline = time.monotonic() + options.max_steps / CONTROL_HZ * 4 + 120
     models = {keys.robot_state: RobotState, keys.policy_trace: DecodeTrace, keys.sim_events: EpisodeEvent}
     while time.monotonic() < deadline and result.recorded is None:
         try:

@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from .arrays import Array
+from .robot import CONTROL_HZ
 
 SCHEMA_VERSION = 1
 
@@ -234,7 +235,7 @@ class PolicySpec(Message):
     horizon: Annotated[int, Field(ge=1, le=MAX_HORIZON)]
     action_dim: Annotated[int, Field(ge=1, le=MAX_ACTION_DIM)]
     action_space: Literal["joint_velocity"] = "joint_velocity"
-    control_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = 15.0
+    control_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = CONTROL_HZ
     normalization: Literal["quantile", "mean_std", "identity"]
     stats: NormStats
     tokenizer_files: dict[Annotated[str, StringConstraints(max_length=128)], bytes] = Field(max_length=16)

@@ -21,9 +21,11 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-import numpy as np
 
-FPS = 15
+import numpy as np
+from tokensteer_proto.robot import CONTROL_HZ
+
+FPS = int(CONTROL_HZ)
 IMAGE_KEYS = ("observation.images.exterior", "observation.images.wrist")
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"

@@ -17,13 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from tokensteer_proto.messages import DIRECTION_VECTORS
 
 from .recording import Recording
 
-DIRS = {
-    "forward": (1.0, 0.0, 0.0), "back": (-1.0, 0.0, 0.0), "left": (0.0, 1.0, 0.0),
-    "right": (0.0, -1.0, 0.0), "up": (0.0, 0.0, 1.0), "down": (0.0, 0.0, -1.0),
-}
+DIRS = DIRECTION_VECTORS
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from tokensteer_proto.messages import DIRECTION_VECTORS
 
-AXES = {
-    "forward": np.array([1.0, 0.0, 0.0]), "back": np.array([-1.0, 0.0, 0.0]),
-    "left": np.array([0.0, 1.0, 0.0]), "right": np.array([0.0, -1.0, 0.0]),
-    "up": np.array([0.0, 0.0, 1.0]), "down": np.array([0.0, 0.0, -1.0]),
-}
+AXES = {name: np.array(vector) for name, vector in DIRECTION_VECTORS.items()}
 
 
 @dataclass(frozen=True)

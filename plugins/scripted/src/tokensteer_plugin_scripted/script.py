@@ -15,7 +15,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-DIRECTIONS = ("forward", "back", "left", "right", "up", "down")
+from tokensteer_proto.messages import DIRECTION_VECTORS
+
+DIRECTIONS = tuple(DIRECTION_VECTORS)
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ from pydantic import Field
 
 from tokensteer_proto.errors import SpecMismatchError, StaleError, TokensteerError
 from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState, SteeringRelease
+from tokensteer_proto.robot import CONTROL_HZ
 from tokensteer_proto.runtime import Service
 from tokensteer_proto.settings import ServiceSettings
 
@@ -33,7 +34,7 @@ class KinematicsSettings(ServiceSettings):
     """Robot state older than this (since it arrived) is stale: no tokens are made from it (s)."""
     intent_hold_s: float = Field(default=1.0, gt=0.0, le=60.0)
     """An active intent not refreshed for this long is dropped (s)."""
-    publish_hz: float = Field(default=15.0, gt=0.0, le=200.0)
+    publish_hz: float = Field(default=CONTROL_HZ, gt=0.0, le=200.0)
     """Rate at which tokens are re-made from fresh state while an intent is active."""
     spec_timeout_s: float = Field(default=0.5, gt=0.0, le=30.0)
     """How long one spec query waits for the policy (s)."""

@@ -14,12 +14,13 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
+from tokensteer_proto.messages import Direction
 
-DIRECTIONS = ("none", "left", "right", "forward", "back", "up", "down")
-"""`steering.direction` is stored as an index into this tuple."""
+DIRECTIONS = ("none", *get_args(Direction))
+"""`steering.direction` is stored as an index into this tuple (the protocol's order; "none": not steered)."""
 
 INCOMPLETE = ".incomplete"
 

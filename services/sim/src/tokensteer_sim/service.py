@@ -33,7 +33,7 @@ from .recorder import EpisodeRecorder, StepRecord, clean_incomplete
 from .settings import SimSettings
 from .viewdata import ViewSource
 
-CONTROL_PERIOD = 1.0 / 15.0
+CONTROL_PERIOD = 1.0 / robot.CONTROL_HZ
 
 
 @dataclass
@@ -176,7 +176,7 @@ class SimService(Service):
         episode_id = f"{cmd.task}-s{cmd.seed}-{int(time.time())}-{self._episodes}"[:64]
         recorder = None
         if self.settings.record:
-            recorder = EpisodeRecorder(self.settings.record_root, episode_id, 15, width, height)
+            recorder = EpisodeRecorder(self.settings.record_root, episode_id, int(robot.CONTROL_HZ), width, height)
         self.episode = Episode(episode_id, cmd.task, cmd.seed, env.instruction, cmd.max_steps or self.settings.max_steps,
                                self.settings.execute_for(spec), recorder=recorder,
                                next_step_at=time.monotonic() + CONTROL_PERIOD)

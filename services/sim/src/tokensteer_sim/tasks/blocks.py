@@ -6,6 +6,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+from tokensteer_proto.messages import DIRECTION_VECTORS
 
 from ..errors import TaskError
 from ..experts import WaypointExpert, grasp_yaw, pick_and_place
@@ -21,7 +22,8 @@ BOWL_CENTRE = np.array([0.449, 0.0])
 """Directly under the tool at HOME_Q (the paper's layout), so the four blocks are equally far from
 the start and a steering direction points straight at its block."""
 RING = 0.15
-DIRECTIONS = {"forward": (1, 0), "back": (-1, 0), "left": (0, 1), "right": (0, -1)}
+DIRECTIONS = {name: DIRECTION_VECTORS[name][:2] for name in ("forward", "back", "left", "right")}
+"""Where each block stands from the bowl, horizontally (the steering directions' x-y)."""
 
 
 def body_yaw(physics: Physics, body: str) -> float:
