@@ -45,6 +45,17 @@ ACTION_DIM = 8
 """7 joint velocities + 1 gripper position (0 open, 1 closed)."""
 
 
+def check_policy_spec(spec) -> None:
+    """Refuse (SpecMismatchError) a policy spec (`messages.PolicySpec`) this robot cannot execute:
+    another action space, action size or control rate. Kinematics and the sim both ask this."""
+    from .errors import SpecMismatchError
+
+    if spec.action_space != "joint_velocity" or spec.action_dim != ACTION_DIM or abs(spec.control_hz - CONTROL_HZ) > 1e-6:
+        raise SpecMismatchError(
+            f"policy {spec.spec_version} speaks {spec.action_dim}-D {spec.action_space} at {spec.control_hz} Hz; "
+            f"this robot executes {ACTION_DIM}-D joint_velocity (7 joint velocities + gripper) at {CONTROL_HZ} Hz")
+
+
 @dataclass(frozen=True)
 class PandaDescription:
     """Paths of the Panda description files inside the installed `example-robot-data`."""

@@ -131,6 +131,8 @@ def test_fit_range_keeps_direction_instead_of_clipping(policy_spec):
 def test_spec_checks(policy_spec):
     with pytest.raises(SpecMismatchError):
         SteeringSpec.from_policy_spec(policy_spec.model_copy(update={"action_dim": 7}))
+    with pytest.raises(SpecMismatchError, match="at 10.0 Hz"):  # the robot's rate, as the sim asks
+        SteeringSpec.from_policy_spec(policy_spec.model_copy(update={"control_hz": 10.0}))
     with pytest.raises(TokenizationError):
         SteeringSpec.from_policy_spec(policy_spec.model_copy(update={"tokenizer_files": {"tokenizer.json": b"{}"}}))
     other = fast.FastTokenizer.fit(np.zeros((4, 5, 8)), vocab_size=200)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tokensteer_proto import fast, messages
+from tokensteer_proto import fast, messages, robot
 from tokensteer_proto.errors import IntentError, SpecMismatchError, TokenizationError
 from tokensteer_proto.messages import PolicySpec, SteeringTokens
 from tokensteer_proto.normalize import Normalizer
@@ -56,10 +56,7 @@ class SteeringSpec:
     @classmethod
     def from_policy_spec(cls, spec: PolicySpec) -> SteeringSpec:
         """Check and compile a PolicySpec. Raises SpecMismatchError or TokenizationError."""
-        if spec.action_space != "joint_velocity":
-            raise SpecMismatchError(f"action space {spec.action_space!r} is not joint_velocity")
-        if spec.action_dim != N_JOINTS + 1:
-            raise SpecMismatchError(f"action_dim {spec.action_dim}; steering needs 7 joint velocities + gripper = 8")
+        robot.check_policy_spec(spec)
         # the shape fills a public (byte-level) FAST config's null time_horizon / action_dim
         tok = fast.load_blob(dict(spec.tokenizer_files), time_horizon=spec.horizon, action_dim=spec.action_dim)
         if (tok.time_horizon, tok.action_dim) != (spec.horizon, spec.action_dim):

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from tokensteer_proto import codec
 from tokensteer_proto import robot
-from tokensteer_proto.errors import DecodeError, SpecMismatchError, TokensteerError
+from tokensteer_proto.errors import DecodeError, TokensteerError
 from tokensteer_proto.messages import (ActionChunk, CameraFrames, EpisodeCommand, EpisodeEvent, Observation, PolicySpec,
                                       RobotState, SceneState, SteeringRelease, SteeringTokens)
 from tokensteer_proto.runtime import QueryError, Service
@@ -159,10 +159,7 @@ class SimService(Service):
         except (QueryError, DecodeError) as exc:
             self.log.info("no policy spec to check", extra={"reason": str(exc)[:200]})
             return None
-        if spec.action_dim != robot.ACTION_DIM or spec.action_space != "joint_velocity" or abs(spec.control_hz - robot.CONTROL_HZ) > 1e-6:
-            raise SpecMismatchError(
-                f"policy {spec.spec_version} speaks {spec.action_dim}-D {spec.action_space} at {spec.control_hz} Hz; "
-                f"the sim executes {robot.ACTION_DIM}-D joint_velocity at {robot.CONTROL_HZ} Hz")
+        robot.check_policy_spec(spec)
         return spec
 
     def _start(self, cmd: EpisodeCommand) -> EpisodeEvent:
