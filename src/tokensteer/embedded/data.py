@@ -64,6 +64,12 @@ def _decode_png_column(table, key: str, rows: np.ndarray, out: np.ndarray) -> No
         out[i] = np.asarray(Image.open(io.BytesIO(col[int(row)].as_py())).convert("RGB"))
 
 
+def _vectors(ds, table, key: str, rows: np.ndarray) -> np.ndarray:
+    """(len(rows), D) float32 of a vector feature, D as the dataset declares it."""
+    size = ds.meta.features[key]["shape"][0]
+    return np.asarray(table.column(key).take(rows).to_pylist(), dtype=np.float32).reshape(-1, size)
+
+
 def _sidecar(root: Path) -> list[dict]:
     side = root / EPISODES_FILE
     return [json.loads(line) for line in side.read_text().splitlines() if line.strip()] if side.is_file() else []
@@ -118,8 +124,8 @@ def load_demos(root: str | Path, repo_id: str = "tokensteer/embedded_demos", tas
         out = slice(row, row + len(rows))
         _decode_png_column(table, IMAGE_KEYS[0], rows, exterior[out])
         _decode_png_column(table, IMAGE_KEYS[1], rows, wrist[out])
-        state.append(np.asarray(table.column(STATE_KEY).take(rows).to_pylist(), dtype=np.float32).reshape(-1, 8))
-        action.append(np.asarray(table.column(ACTION_KEY).take(rows).to_pylist(), dtype=np.float32).reshape(-1, 8))
+        state.append(_vectors(ds, table, STATE_KEY, rows))
+        action.append(_vectors(ds, table, ACTION_KEY, rows))
         ep = table.column("episode_index").to_numpy()
         episode.append(ep[rows] + offset)
         names = {int(i): str(name) for name, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}

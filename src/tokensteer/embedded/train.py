@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tokensteer_proto.robot import ACTION_DIM
 
-HORIZON, ACTION_DIM = 10, 8
+HORIZON = 10
+"""Actions per chunk: a training choice, saved as the checkpoint's `chunk_size` (eval reads it there)."""
 IMAGE_FEATURES = ("observation.images.exterior_image_1_left", "observation.images.wrist_image_left")
 """Policy input names (the backend maps two image inputs to the exterior and wrist cameras, in order)."""
 
