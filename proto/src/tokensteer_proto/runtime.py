@@ -199,10 +199,19 @@ class Service:
         self._session().put(key, codec.encode(message))
         self.counters.add("out")
 
+    @property
+    def sender(self) -> str:
+        """This service's name in the messages it sends (`name.instance`)."""
+        return f"{self.name}.{self.instance}"[:64]
+
+    def next_seq(self) -> int:
+        """The next sequence number of this service's messages (one counter for all of them)."""
+        self._seq += 1
+        return self._seq
+
     def message(self, model: type[M], **fields: Any) -> M:
         """Build a message stamped now, with this service as sender and the next seq number."""
-        self._seq += 1
-        return model.now(f"{self.name}.{self.instance}"[:64], self._seq, **fields)
+        return model.now(self.sender, self.next_seq(), **fields)
 
     def query(self, key: str, request: Message | None, reply_model: type[M], timeout_s: float = 1.0) -> M:
         """Ask the queryable on `key`; return its first valid reply or raise QueryError/DecodeError."""

@@ -146,10 +146,9 @@ class KinematicsService(Service):
             age = self._state.age()
             if state is None or age > self.settings.state_max_age_s:
                 raise StaleError(f"robot state is {age:.3f}s old (limit {self.settings.state_max_age_s}s)")
-            self._seq += 1
             tokens = steering_tokens(
                 intent.direction, intent.vector, intent.magnitude, state.joint_position, state.gripper_position,
-                self._spec, sender=f"{self.name}.{self.instance}"[:64], seq=self._seq, ttl_s=self.settings.ttl_s,
+                self._spec, sender=self.sender, seq=self.next_seq(), ttl_s=self.settings.ttl_s,
                 episode_id=state.episode_id, model=self._model, limits=self._limits, fit_range=self.settings.fit_range,
             )
         except TokensteerError as exc:

@@ -90,7 +90,7 @@ class PolicyService(Service):
         """Serve another model (safe from any thread): applied on the service thread before the next
         inference, then the new spec is announced and steering built for the old one is dropped."""
         self._next_engine = engine
-        self._wake.set()
+        self.wake()
 
     def _apply_engine(self) -> None:
         engine, self._next_engine = self._next_engine, None
