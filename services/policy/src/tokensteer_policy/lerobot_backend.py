@@ -21,6 +21,8 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 import torch
+from tokensteer_proto.messages import NormStats
+from tokensteer_proto.normalize import Normalizer
 
 from .model import Vocab
 from .tiny import SKIP_TOKENS, architecture, read_arch
@@ -161,22 +163,27 @@ class Pi0FastModel:
         """openpi's π0-FAST prompt: lower-cased task and the normalised state digitised into 256 bins
         (quantile stats when given, else mean/std, as the checkpoint normalises its state)."""
         s = np.asarray(state, dtype=np.float64)
-        if self.state_q01 is not None and self.state_q99 is not None:
-            lo, hi = self.state_q01[: s.size], self.state_q99[: s.size]
-            if lo.size != s.size:
-                raise ValueError(f"state stats cover {lo.size} dims, the state has {s.size}")
-            width = np.where(hi - lo == 0, 1e-8, hi - lo)
-            s = (s - lo) / width * 2 - 1
-        elif self.state_mean is not None and self.state_std is not None:
-            mean, std = self.state_mean[: s.size], self.state_std[: s.size]
-            if mean.size != s.size:
-                raise ValueError(f"state stats cover {mean.size} dims, the state has {s.size}")
-            s = (s - mean) / (std + 1e-8)
+        norm = self._state_normalizer(s.size)
+        if norm is not None:
+            s = norm.normalize(s, clip=False)
         if self.state_clip:
             s = np.clip(s, -1, 1)
         bins = np.digitize(s, bins=np.linspace(-1, 1, 256 + 1)[:-1]) - 1
         text = instruction.lower().strip().replace("_", " ").replace("\n", " ")
         return f"Task: {text}, State: {' '.join(map(str, bins.tolist()))};\n"
+
+    def _state_normalizer(self, size: int) -> Normalizer | None:
+        """The state's normaliser (the action contract's own formulas) over its first `size` stats
+        (checkpoints may store stats padded past the state); None when there are no stats."""
+        if self.state_q01 is not None and self.state_q99 is not None:
+            mode, stats = "quantile", {"q01": self.state_q01[:size], "q99": self.state_q99[:size]}
+        elif self.state_mean is not None and self.state_std is not None:
+            mode, stats = "mean_std", {"mean": self.state_mean[:size], "std": self.state_std[:size]}
+        else:
+            return None
+        if any(v.size != size for v in stats.values()):
+            raise ValueError(f"state stats cover {min(v.size for v in stats.values())} dims, the state has {size}")
+        return Normalizer(mode, NormStats(**stats), size, clip=False)
 
     def prepare(self, observation: Any) -> Prepared:
         """An `Observation` (or a Prepared, passed through) -> model inputs."""
