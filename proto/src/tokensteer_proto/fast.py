@@ -33,6 +33,7 @@ import json
 import math
 from importlib import resources
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from tokenizers import Tokenizer, decoders, models, trainers
@@ -65,14 +66,30 @@ def byte_decoder() -> dict[str, int]:
     return {chr(c): b for b, c in zip(printable, chars)}
 
 
-def _decoder_kind(bpe: Tokenizer) -> str | None:
-    """The BPE decoder's kind: ByteLevel, Fuse, None (no decoder) or the unsupported type(s)."""
-    decoder = json.loads(bpe.to_str()).get("decoder") or {}
+def decoder_kind(tokenizer_json: str) -> str | None:
+    """A BPE's decoder kind, from its `tokenizer.json` text: ByteLevel, Fuse, None (no decoder) or
+    the unsupported type(s). ByteLevel means the public FAST format, None/Fuse tokensteer's."""
+    decoder = json.loads(tokenizer_json).get("decoder") or {}
     kind = decoder.get("type")
     if kind == "Sequence":
         kinds = {d.get("type") for d in decoder.get("decoders", [])}
         kind = "ByteLevel" if "ByteLevel" in kinds else ("Fuse" if kinds <= {"Fuse"} else ",".join(sorted(map(str, kinds))))
     return kind
+
+
+def token_text_bytes(texts: Sequence[str | None], *, byte_level: bool, special: set[int]) -> list[bytes | None]:
+    """The byte string each token's vocabulary text stands for: its raw bytes through GPT-2's table
+    (byte-level BPE) or its UTF-8 (character-level); None for a missing or special token, or a
+    byte-level text with characters outside the table. The one rule both the tokenizer and the
+    policy's codec read token bytes by."""
+    table = byte_decoder() if byte_level else None
+    out: list[bytes | None] = []
+    for i, text in enumerate(texts):
+        if not text or i in special or (table is not None and any(ch not in table for ch in text)):
+            out.append(None)
+        else:
+            out.append(bytes(table[ch] for ch in text) if table is not None else text.encode("utf-8"))
+    return out
 
 
 class FastTokenizer:
@@ -120,15 +137,9 @@ class FastTokenizer:
         size = int(vocab_size) if vocab_size is not None else self.bpe.get_vocab_size()
         if self.bpe.get_vocab_size() > size:
             raise TokenizationError(f"BPE has {self.bpe.get_vocab_size()} ids, the config's vocab_size is {size}")
-        table = byte_decoder()
-        special = set(self.bpe.get_added_tokens_decoder())
-        out: list[bytes | None] = []
-        for i in range(size):
-            text = self.bpe.id_to_token(i)
-            if not text or i in special or any(ch not in table for ch in text):
-                out.append(None)  # no token, a special token, or a seeded raw character: never encoded
-            else:
-                out.append(bytes(table[ch] for ch in text))
+        # no token, a special token, or a seeded raw character: None, never encoded
+        out = token_text_bytes([self.bpe.id_to_token(i) for i in range(size)], byte_level=True,
+                               special=set(self.bpe.get_added_tokens_decoder()))
         if not any(b is not None for b in out):
             raise TokenizationError("byte-level BPE has no byte tokens")
         self._bytes = out
@@ -372,7 +383,7 @@ def _alphabet_top(bpe: Tokenizer) -> int:
 def _load_byte_level(files: dict[str, bytes], config_name: str, cfg: dict, bpe: Tokenizer,
                      time_horizon: int | None, action_dim: int | None) -> FastTokenizer:
     """The public FAST processor's layout (see the module docstring)."""
-    kind = _decoder_kind(bpe)
+    kind = decoder_kind(bpe.to_str())
     if kind != "ByteLevel":
         raise TokenizationError(f"tokenizer config has no 'format' (the public FAST layout) but its BPE decoder "
                                 f"is {kind!r}, not ByteLevel")

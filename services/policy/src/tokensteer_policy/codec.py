@@ -11,14 +11,13 @@ instead of a silently different one.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from tokensteer_proto.errors import SpecMismatchError
-from tokensteer_proto.fast import byte_decoder
+from tokensteer_proto.fast import decoder_kind, token_text_bytes
 from tokensteer_proto.fast_processor import dequantise, from_text
 from tokensteer_proto.normalize import Normalizer
 
@@ -30,26 +29,12 @@ def token_bytes(bpe: Any, size: int) -> list[bytes]:
     backend = getattr(bpe, "backend_tokenizer", None) or getattr(bpe, "_tokenizer", None)
     if backend is None:
         raise SpecMismatchError("FAST processor's bpe_tokenizer has no `tokenizers` backend")
-    decoder = json.loads(backend.to_str()).get("decoder") or {}
-    kind = decoder.get("type")
-    if kind == "Sequence":
-        kinds = {d.get("type") for d in decoder.get("decoders", [])}
-        kind = "ByteLevel" if "ByteLevel" in kinds else ("Fuse" if kinds <= {"Fuse"} else ",".join(sorted(map(str, kinds))))
+    kind = decoder_kind(backend.to_str())
+    if kind not in ("ByteLevel", None, "Fuse"):
+        raise SpecMismatchError(f"FAST tokenizer decoder {kind!r} is not supported (ByteLevel or none/Fuse)")
     raw = bpe.convert_ids_to_tokens(list(range(size)))
     special = set(getattr(bpe, "all_special_ids", []) or [])
-    out: list[bytes] = []
-    if kind == "ByteLevel":
-        table = byte_decoder()
-        for i, tok in enumerate(raw):
-            if tok is None or i in special or any(ch not in table for ch in tok):
-                out.append(b"")
-            else:
-                out.append(bytes(table[ch] for ch in tok))
-    elif kind in (None, "Fuse"):
-        out = [b"" if (tok is None or i in special) else tok.encode("utf-8") for i, tok in enumerate(raw)]
-    else:
-        raise SpecMismatchError(f"FAST tokenizer decoder {kind!r} is not supported (ByteLevel or none/Fuse)")
-    return out
+    return [b or b"" for b in token_text_bytes(raw, byte_level=kind == "ByteLevel", special=special)]
 
 
 @dataclass
