@@ -39,6 +39,18 @@ def test_spec_says_what_the_policy_was_trained_and_tuned_for(engine):
     assert (embedded.image_size, embedded.execute_steps) == ((64, 64), 4)  # what docs/embedded-policy.md measured
 
 
+def test_the_shipped_tokenizer_runs_this_packages_own_processor():
+    """The embedded policy's FAST directory carries a verbatim copy of proto's processor source
+    (what LeRobot's AutoProcessor executes), not an older one."""
+    from importlib import resources
+
+    from tokensteer_policy.settings import EMBEDDED_DIR
+    from tokensteer_proto import fast_processor
+
+    source = resources.files("tokensteer_proto").joinpath("fast_processor.py").read_bytes()
+    assert (EMBEDDED_DIR / "fast_tokenizer" / fast_processor.PROCESSOR_FILE).read_bytes() == source
+
+
 def test_execute_steps_beyond_the_horizon_are_refused(engine):
     with pytest.raises(SpecMismatchError, match="execute_steps 11"):
         PolicyEngine(engine.model, engine.codec, normalization=engine.normalization, stats=engine.stats,
