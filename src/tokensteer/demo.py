@@ -225,7 +225,9 @@ def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dic
     options.out_dir.mkdir(parents=True, exist_ok=True)
     policy_env, model_line = policy_environment()
     report(f"policy: {model_line}")
-    launcher = Launcher(demo_definitions(options, policy_env), namespace=f"demo-{int(time.time())}", startup_timeout_s=120, report=report)
+    # --fast: every service on the sim's clock and the sim in lockstep, so the fast episode is the 15 Hz one
+    launcher = Launcher(demo_definitions(options, policy_env), namespace=f"demo-{int(time.time())}", startup_timeout_s=120,
+                        report=report, sim_time=not options.real_time)
     try:
         launcher.start()
         with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as session:

@@ -102,10 +102,14 @@ class Launcher:
         startup_timeout_s: float = 30.0,
         report: Callable[[str], None] = print,
         interactive: frozenset[str] = frozenset(),
+        sim_time: bool = False,
     ) -> None:
         self.definitions = definitions
         self.interactive = interactive
         """Services that share the launcher's terminal (the keyboard plugin reads /dev/tty)."""
+        self.sim_time = sim_time
+        """Every service on the sim's clock and the sim in lockstep (a fast run that means the same
+        as a real-time one: `TOKENSTEER_USE_SIM_TIME`, `TOKENSTEER_LOCKSTEP`)."""
         self.keys = Keys(namespace)
         self.router_listen = router_listen
         self.startup_timeout_s = startup_timeout_s
@@ -167,6 +171,8 @@ class Launcher:
             "TOKENSTEER_ZENOH__CONNECT": json.dumps(self.router_endpoints),
             "PYTHONUNBUFFERED": "1",
         })
+        if self.sim_time:
+            env.update({"TOKENSTEER_USE_SIM_TIME": "true", "TOKENSTEER_LOCKSTEP": "true"})
         return env
 
     def _start_service(self, definition: ServiceDefinition) -> None:

@@ -98,6 +98,22 @@ class Keys:
         """Raw traffic of a benchmark (e.g. a Zenoh ping-pong next to the services)."""
         return f"{self.prefix}/bench/{name}"
 
+    @property
+    def user_goal(self) -> str:
+        """UserGoal: where a simulated user would steer now, from the task (pub/sub)."""
+        return f"{self.prefix}/sim/user_goal"
+
+    # sim clock
+    @property
+    def clock(self) -> str:
+        """SimTime of the simulation, after every control step (pub/sub; ROS 2's `/clock`)."""
+        return f"{self.prefix}/clock"
+
+    def clock_sync(self, service: str = "*") -> str:
+        """SimTime -> SimTime (queryable): in lockstep the sim waits until `service` has done
+        everything it does at that time."""
+        return f"{self.prefix}/clock/sync/{service}"
+
     # every service
     def alive(self, service: str = "*", instance: str = "*") -> str:
         """Liveliness token of a running service."""

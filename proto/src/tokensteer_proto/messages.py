@@ -1,8 +1,9 @@
 """Every message that crosses Zenoh, one pydantic model each.
 
 All models forbid unknown fields, hold only finite numbers, bound their arrays and strings, and
-carry a header: `schema_version`, `stamp` (sender's wall clock, s), `seq` (per-sender counter) and
-`sender` (service/instance id). Build them with `Model.now(sender, seq, ...)` or pass the header.
+carry a header: `schema_version`, `stamp` (sender's clock, s: the wall clock, or sim time for a
+service run with `use_sim_time`), `seq` (per-sender counter) and `sender` (service/instance id).
+Build them with `Model.now(sender, seq, ...)` or pass the header.
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ MAX_LINKS = 16
 
 ImageSide = Annotated[int, Field(ge=8, le=MAX_IMAGE_SIDE)]
 """One side of a camera image, in pixels."""
+Detail = dict[Annotated[str, StringConstraints(max_length=64)], float | int | str | bool | None]
+"""Flat facts about an episode (JSON-able values)."""
 
 
 class Message(BaseModel):
@@ -78,6 +81,8 @@ class RawIntentSample(Message):
     direction: Direction | None = None
     """For `discrete`: the direction pressed/decoded."""
     confidence: Unit = 1.0
+    magnitude: Annotated[float, Field(gt=0.0, le=2.0)] | None = None
+    """For `discrete`: the speed (m/s) this press asks for; None: the intent service's default."""
     velocity: Array("float64", (None,), max_len=3) | None = None
     """For `continuous`: a 2-D (x, y) or 3-D velocity in `frame`, in `units`."""
     frame: Literal["base", "screen"] = "base"
@@ -95,6 +100,8 @@ class RawIntentSample(Message):
                 raise ValueError("a continuous sample needs a 2-D or 3-D velocity")
         if self.kind != "continuous" and self.velocity is not None:
             raise ValueError(f"a {self.kind} sample carries no velocity")
+        if self.kind != "discrete" and self.magnitude is not None:
+            raise ValueError(f"a {self.kind} sample carries no magnitude")
         return self
 
 
@@ -352,15 +359,15 @@ class EpisodeCommand(Message):
     seed: Annotated[int, Field(ge=0, lt=2**32)] = 0
     instruction: Text | None = None
     max_steps: Annotated[int, Field(ge=1, le=100_000)] | None = None
+    detail: Detail = Field(default_factory=dict, max_length=16)
+    """For `start`: notes for whoever follows the episode (e.g. the scripted user's `user`,
+    `script`, `magnitude`), copied into its `started` event."""
 
     @model_validator(mode="after")
     def _start_needs_task(self) -> Self:
         if self.action == "start" and self.task is None:
             raise ValueError("start needs a task")
         return self
-
-
-Detail = dict[Annotated[str, StringConstraints(max_length=64)], float | int | str | bool | None]
 
 
 class EpisodeEvent(Message):
@@ -373,6 +380,28 @@ class EpisodeEvent(Message):
     instruction: Text | None = None
     step: Annotated[int, Field(ge=0)] = 0
     detail: Detail = Field(default_factory=dict, max_length=64)
+
+
+class SimTime(Message):
+    """The simulation's clock. Published by the sim on `keys.clock` after every control step; in
+    lockstep mode also the sim's `clock_sync` request, answered with the same time once the
+    follower has done everything it does at that time."""
+
+    time: Annotated[float, Field(ge=0.0)]
+    """Sim seconds since the sim started (each episode starts on a whole second)."""
+    step: Annotated[int, Field(ge=0)] = 0
+    """Control steps of the current episode at this time."""
+    episode_id: Name | None = None
+
+
+class UserGoal(Message):
+    """Where a simulated user would steer now: the task's hint for the oracle plugin (never a judge)."""
+
+    episode_id: Name
+    step: Annotated[int, Field(ge=0)] = 0
+    goal: Array("float64", (3,)) | None = None
+    """Tool position to steer toward (m, base frame); None: a user would let the policy act."""
+    reason: Text = ""
 
 
 class ServiceHealth(Message):
@@ -406,6 +435,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     SteeringControl,
     EpisodeCommand,
     EpisodeEvent,
+    SimTime,
+    UserGoal,
     ServiceHealth,
     SceneState,
     CameraFrames,

@@ -17,10 +17,11 @@ from typing import Any, ClassVar, Generic, TypeVar
 import zenoh
 
 from . import codec
+from .clock import Clock, SimClock, WallClock, make_clock
 from .errors import DecodeError, StaleError, TokensteerError
 from .keys import Keys
 from .logs import get_logger
-from .messages import Message, ServiceHealth
+from .messages import Message, ServiceHealth, SimTime
 from .settings import ServiceSettings
 
 M = TypeVar("M", bound=Message)
@@ -73,8 +74,11 @@ class Inbox(Generic[M]):
     for `drain()` and the newest for `latest()`."""
 
     def __init__(self, key: str, model: type[M], fifo: bool, counters: Counters,
-                 on_reject: Callable[[str, DecodeError], None], wake: threading.Event) -> None:
+                 on_reject: Callable[[str, DecodeError], None], wake: threading.Event,
+                 clock: Clock | None = None) -> None:
         self.key = key
+        self._clock: Clock = clock or WallClock()
+        """What `age()` measures with: arrival on the wall's monotonic clock, or the stamp on sim time."""
         self.model = model
         depth = FIFO_DEPTH if fifo else 1
         self._raw: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=depth)
@@ -91,7 +95,7 @@ class Inbox(Generic[M]):
         """Zenoh callback side: enqueue only."""
         if len(self._raw) == self._raw.maxlen and self._raw.maxlen != 1:
             self.dropped += 1
-        self._raw.append((time.monotonic(), payload))
+        self._raw.append((self._clock.monotonic(), payload))
         self._wake.set()
 
     def decode_pending(self) -> None:
@@ -125,9 +129,11 @@ class Inbox(Generic[M]):
         return self._latest
 
     def age(self) -> float:
-        """Seconds since the newest valid message arrived (infinity if none)."""
+        """Seconds since the newest valid message arrived (on sim time: since it was stamped; infinity if none)."""
         self.decode_pending()
-        return float("inf") if self._latest_at is None else time.monotonic() - self._latest_at
+        if self._latest is None or self._latest_at is None:
+            return float("inf")
+        return self._clock.age(self._latest.stamp, self._latest_at)
 
 
 class Service:
@@ -135,7 +141,12 @@ class Service:
 
     name: ClassVar[str] = "service"
     tick_hz: ClassVar[float] = 0.0
-    """If > 0, `tick(now)` runs at this rate on the service thread."""
+    """If > 0, `tick(now)` runs at this rate (wall clock) on the service thread."""
+    clock_source: ClassVar[bool] = False
+    """True for the service that publishes sim time (the sim); the others follow `keys.clock`."""
+    clock_upstream: ClassVar[tuple[str, ...]] = ()
+    """Services whose output this one acts on, in lockstep: `sync_upstream` makes sure what they
+    published for a sim time has arrived (e.g. kinematics: the intent service)."""
 
     def __init__(self, settings: ServiceSettings) -> None:
         self.settings = settings
@@ -143,6 +154,9 @@ class Service:
         self.instance = settings.instance
         self.log = get_logger(self.name, self.instance, settings.log_level)
         self.counters = Counters()
+        self.clock: Clock = make_clock(settings.use_sim_time)
+        """The time this service acts on (`clock.py`): sim time with `use_sim_time`, else the wall clock."""
+        self._clock_in: Inbox[SimTime] | None = None
         self.session: zenoh.Session | None = None
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -163,7 +177,7 @@ class Service:
         """Declare subscriptions, queryables and publishers. The session is open."""
 
     def tick(self, now: float) -> None:
-        """Periodic work at `tick_hz` (wall-clock seconds in `now`)."""
+        """Periodic work at `tick_hz`; `now` is `self.clock.now()` (sim time with `use_sim_time`)."""
 
     def teardown(self) -> None:
         """Release the service's own resources; called once before the session closes."""
@@ -177,7 +191,7 @@ class Service:
 
     def subscribe(self, key: str, model: type[M], handler: Callable[[M], None] | None = None, *, fifo: bool = False) -> Inbox[M]:
         """Receive `model` messages on `key`; `handler` (if any) runs on the service thread."""
-        inbox: Inbox[M] = Inbox(key, model, fifo, self.counters, self._reject, self._wake)
+        inbox: Inbox[M] = Inbox(key, model, fifo, self.counters, self._reject, self._wake, self.clock)
         self._inboxes.append((inbox, handler))
         self._declared.append(self._session().declare_subscriber(key, lambda s: inbox.push(s.payload.to_bytes())))
         return inbox
@@ -210,8 +224,8 @@ class Service:
         return self._seq
 
     def message(self, model: type[M], **fields: Any) -> M:
-        """Build a message stamped now, with this service as sender and the next seq number."""
-        return model.now(self.sender, self.next_seq(), **fields)
+        """Build a message stamped now (this service's clock), with this service as sender and the next seq number."""
+        return model(stamp=self.clock.now(), seq=self.next_seq(), sender=self.sender, **fields)
 
     def query(self, key: str, request: Message | None, reply_model: type[M], timeout_s: float = 1.0) -> M:
         """Ask the queryable on `key`; return its first valid reply or raise QueryError/DecodeError."""
@@ -227,6 +241,29 @@ class Service:
     def count(self, name: str, n: int = 1) -> None:
         self.counters.add(name, n)
 
+    def sync_upstream(self, request: SimTime) -> None:
+        """Lockstep: ask each `clock_upstream` service to catch up with `request.time`, then run the
+        handlers of what has arrived. Its answer comes the way its messages do (same sender, same
+        router, same receiver: in order), so everything it published for that time is in when this
+        returns. An upstream that is not running is skipped at once (nobody serves its key)."""
+        for name in self.clock_upstream:
+            try:
+                self.query(self.keys.clock_sync(name), request, SimTime, timeout_s=self.settings.sync_timeout_s + 1.0)
+            except (QueryError, DecodeError):
+                self.counters.add("clock_sync_upstream_missed")
+        self.process_pending()
+
+    def process_pending(self) -> None:
+        """Run the handlers of everything received so far, now (for a query handler that must
+        act on what arrived before its query, such as a lockstep clock sync)."""
+        self._apply_clock()
+        for inbox, handler in self._inboxes:
+            if handler is None:
+                inbox.decode_pending()
+                continue
+            for msg in inbox.drain():
+                self._guard(inbox.key, handler, msg)
+
     def set_health(self, state: str, detail: str = "") -> None:
         self._health_state, self._health_detail = state, detail
 
@@ -234,6 +271,8 @@ class Service:
     def open(self) -> None:
         """Open the Zenoh session, call `setup()`, then declare the liveliness token."""
         self.session = zenoh.open(self.settings.zenoh.to_config())
+        if isinstance(self.clock, SimClock) and not self.clock_source:
+            self._clock_in = self.subscribe(self.keys.clock, SimTime)
         self.setup()
         # Declared last, so that "alive" means every subscriber and queryable is in place.
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance)))
@@ -330,7 +369,8 @@ class Service:
                 self._heartbeat()
                 next_beat = now + self.settings.heartbeat_s
             if period is not None and next_tick <= now:
-                self._guard("tick", self.tick, time.time())
+                self._apply_clock()
+                self._guard("tick", self.tick, self.clock.now())
                 next_tick = max(next_tick + period, time.monotonic())
             self._dispatch()
             self._guard("poll", self.poll)
@@ -339,7 +379,15 @@ class Service:
             if self._wake.wait(timeout):
                 self._wake.clear()
 
+    def _apply_clock(self) -> None:
+        """Follow the sim's clock to its newest time (before anything that may read it)."""
+        if self._clock_in is not None and isinstance(self.clock, SimClock):
+            latest = self._clock_in.latest()
+            if latest is not None:
+                self.clock.advance(latest.time)
+
     def _dispatch(self) -> None:
+        self._apply_clock()  # first: a query or message that arrived after a tick sees its time
         while self._queries:
             self._answer(*self._queries.popleft())
         for inbox, handler in self._inboxes:

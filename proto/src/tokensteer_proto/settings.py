@@ -100,6 +100,11 @@ class ServiceSettings(BaseSettings):
     heartbeat_s: float = Field(default=1.0, gt=0.0, le=60.0)
     """Period of the health heartbeat; a service silent for 3 periods is reported unhealthy."""
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    use_sim_time: bool = False
+    """Act on the sim's clock (`keys.clock`) instead of the wall clock, like ROS 2's `use_sim_time`:
+    stamps, expiry, freshness, dwell and release timers all follow sim time (`clock.py`)."""
+    sync_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
+    """With sim time: longest (wall) wait for this service's own threads at a lockstep clock sync."""
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
 
     @field_validator("namespace", "instance")

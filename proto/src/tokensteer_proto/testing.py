@@ -26,9 +26,11 @@ from .messages import (
     CameraFrames,
     SceneState,
     ServiceHealth,
+    SimTime,
     SteeringRelease,
     SteeringControl,
     SteeringTokens,
+    UserGoal,
 )
 from .settings import ServiceSettings, ZenohSettings
 
@@ -103,6 +105,9 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
             links=rng.normal(size=(9, 3)),
         ),
         CameraFrames(**head(18), episode_id="ep-1", step=3, exterior_image=img(), wrist_image=img()),
+        SimTime(**head(19), time=12.4, step=6, episode_id="ep-1"),
+        UserGoal(**head(20), episode_id="ep-1", step=6, goal=np.array([0.5, 0.1, 0.2]), reason="heading to a wrong object"),
+        EpisodeCommand(**head(21), action="start", task="block_bowl", seed=8, detail={"user": "script", "script": "1 left"}),
         ServiceHealth(**head(15), service="sim", instance="sim-0", state="ok", uptime_s=3.5, counters={"in": 4, "rejected": 1}, listen=["tcp/127.0.0.1:7447"], keys=["a/b"], served=["a/c"]),
     ]
 

@@ -239,3 +239,39 @@ def test_oracle_user_reads_robot_state_and_episode_goal_over_zenoh():
         finally:
             stop.set()
             listener.close()
+
+
+def test_on_sim_time_a_clock_sync_answers_once_the_episode_user_has_acted():
+    """Lockstep: the sim's started event, then a sync at its time; the reply comes only after the
+    scripted user's press is out as a DirectionIntent. Its script runs on sim time: a second of it
+    lasts 15 syncs however long they take on the wall clock, and the press carries its speed."""
+    from tokensteer_proto.messages import EpisodeEvent, SimTime
+
+    settings = _settings(unique_namespace(), "scripted", use_sim_time=True, plugin_options={"scripted": {
+        "on_episode": True, "mode": "script"}})
+    with IntentService(settings) as svc:
+        listener = Listener(svc)
+        try:
+            def sync(t: float, step: int) -> None:
+                req = SimTime(stamp=t, seq=step + 10, sender="sim.t", time=t, step=step, episode_id="ep-1")
+                replies = list(listener.session.get(svc.keys.clock_sync("intent"), payload=codec.encode(req), timeout=5.0))
+                assert codec.decode(replies[0].ok.payload.to_bytes(), SimTime).time == t
+
+            sync(0.5, 0)
+            assert not any(m.active for _, m in list(listener.directions.queue))
+            listener.session.put(svc.keys.sim_events, codec.encode(EpisodeEvent(
+                stamp=1.0, seq=1, sender="sim.t", episode_id="ep-1", kind="started",
+                detail={"user": "script", "script": "1.0 left", "magnitude": 0.8})))
+            time.sleep(0.2)
+            sync(1.0, 0)  # the episode starts: the press is out before the reply
+            active = [m for _, m in list(listener.directions.queue) if m.active]
+            assert active and active[0].direction == "left" and active[0].magnitude == 0.8
+            assert active[0].stamp == 1.0  # stamped with sim time
+            for k in range(1, 15):
+                time.sleep(0.05 if k == 7 else 0.0)  # wall-clock gaps change nothing
+                sync(1.0 + k / 15, k)
+            assert listener.directions.queue[-1][1].active  # 14/15 s in: still steering
+            sync(2.0, 15)  # one second of sim time: released
+            assert not listener.directions.queue[-1][1].active
+        finally:
+            listener.close()

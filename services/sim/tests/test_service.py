@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import zenoh
 from tokensteer_proto import codec
-from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent, RobotState
+from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent, RobotState, SimTime
+from tokensteer_proto.runtime import Service
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings
 
 from tokensteer_sim.errors import RenderError
@@ -172,7 +173,7 @@ def test_policy_with_another_action_space_is_refused(rig) -> None:
 def test_cameras_and_open_loop_steps_follow_the_policy_spec(rig) -> None:
     sim, policy, client = rig
     started = client.command(action="start", task="block_bowl", seed=0, max_steps=12)
-    assert started.detail == {"width": 48, "height": 40, "execute_steps": 4}
+    assert {k: started.detail[k] for k in ("width", "height", "execute_steps")} == {"width": 48, "height": 40, "execute_steps": 4}
     client.wait_for("timeout")
     assert [o.step for o in policy.observations] == [0, 4, 8]
     assert policy.observations[0].exterior_image.shape == (40, 48, 3)
@@ -183,7 +184,7 @@ def test_cameras_and_open_loop_steps_follow_the_policy_spec(rig) -> None:
 def test_explicit_sim_settings_win_over_the_policy_spec(rig) -> None:
     sim, policy, client = rig
     started = client.command(action="start", task="block_bowl", seed=0, max_steps=10)
-    assert started.detail == {"width": 32, "height": 32, "execute_steps": 5}
+    assert {k: started.detail[k] for k in ("width", "height", "execute_steps")} == {"width": 32, "height": 32, "execute_steps": 5}
     client.wait_for("timeout")
     assert [o.step for o in policy.observations] == [0, 5]
     assert policy.observations[0].wrist_image.shape == (32, 32, 3)
@@ -193,7 +194,7 @@ def test_explicit_sim_settings_win_over_the_policy_spec(rig) -> None:
 def test_without_a_spec_the_sim_uses_its_defaults(rig) -> None:
     sim, policy, client = rig
     started = client.command(action="start", task="block_bowl", seed=0, max_steps=1)
-    assert started.detail == {"width": 224, "height": 224, "execute_steps": 8}
+    assert {k: started.detail[k] for k in ("width", "height", "execute_steps")} == {"width": 224, "height": 224, "execute_steps": 8}
 
 
 def test_success_event_carries_the_task_facts() -> None:
@@ -227,3 +228,45 @@ def test_reset_puts_the_scene_back_without_running(rig) -> None:
     time.sleep(0.3)
     assert sim.episode is None and not policy.observations
     assert client.command(action="reset").task == "language_blocks"  # same task when none is named
+
+
+class _Follower(Service):
+    """Stands in for a clock follower: answers the sim's clock syncs, noting the order they come in."""
+
+    def __init__(self, name: str, settings: ServiceSettings, log: list) -> None:
+        self.name = name
+        super().__init__(settings)
+        self.calls = log
+
+    def setup(self) -> None:
+        self.serve(self.keys.clock_sync(self.name), SimTime, self.on_sync)
+
+    def on_sync(self, request: SimTime) -> SimTime:
+        self.calls.append((self.name, request.time, request.step))
+        return self.message(SimTime, time=request.time, step=request.step, episode_id=request.episode_id)
+
+
+def _slow_chunk(obs):
+    time.sleep(0.6)  # past chunk_timeout_s: without lockstep the arm would hold
+    return constant_chunk(0.3)(obs)
+
+
+@pytest.mark.parametrize("rig", [(_slow_chunk, {"lockstep": True})], indirect=True)
+def test_lockstep_waits_for_the_policy_and_syncs_followers_in_order(rig) -> None:
+    sim, policy, client = rig
+    calls: list = []
+    loc = sim.listen_locators()
+    followers = [_Follower(n, ServiceSettings(namespace=sim.keys.namespace, zenoh=ZenohSettings(connect=loc)), calls)
+                 for n in ("kinematics", "intent")]
+    with followers[0], followers[1]:
+        wait_until_seen(sim, "intent")
+        wait_until_seen(sim, "kinematics")
+        client.command(action="start", task="block_bowl", seed=0, max_steps=10)
+        end = client.wait_for("timeout", timeout=30)
+    assert end.detail["holds"] == 0 and not [e for e in client.events if e.kind == "hold"]
+    assert [o.step for o in policy.observations] == [0, 8]
+    base = calls[0][1]
+    assert base == int(base) >= 1  # an episode starts on a whole second of sim time
+    # every step (and the start) syncs intent then kinematics, at base + step / 15
+    expected = [(n, base + k / 15.0, k) for k in range(11) for n in ("intent", "kinematics")]
+    assert [(n, round(t, 9), k) for n, t, k in calls] == [(n, round(t, 9), k) for n, t, k in expected]

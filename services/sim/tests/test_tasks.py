@@ -93,3 +93,40 @@ def test_the_bowl_is_directly_under_the_gripper_and_the_blocks_equally_far() -> 
         for direction, block in env.task.block_in.items():
             d = env.physics.data.body(block).xpos[:2] - tool
             assert abs(np.linalg.norm(d) - RING) < 0.04, direction
+
+
+def test_language_hint_steers_only_while_the_tool_heads_to_a_wrong_block() -> None:
+    """The simulated operator of the language experiment: nothing while the policy hovers or heads
+    for the named block; the named block (level, at the tool's height) while it heads elsewhere."""
+    with SimEnv("language_blocks", render=False) as env:
+        env.reset(5, "pick up the green cube and place it in the bowl")
+        task = env.task
+        assert task.user_goal(env.physics) == (None, "not heading to a wrong block")  # hovering at the start
+        for block, wanted in (("blue_bar", True), ("green_cube", False)):
+            env.reset(5, "pick up the green cube and place it in the bowl")
+            expert = task.block_expert(env.physics, block)
+            hints = []
+            for _ in range(12):  # the expert flies toward `block`: 0.8 s
+                env.step(expert.act(env.physics))
+                hints.append(task.user_goal(env.physics))
+            goal, reason = hints[-1]
+            if wanted:
+                target = env.physics.data.body("green_cube").xpos
+                assert goal is not None and reason == "heading to blue_bar"
+                np.testing.assert_allclose(goal, [target[0], target[1], env.physics.tool_pos[2]], atol=1e-9)
+            else:
+                assert goal is None
+
+
+def test_user_study_hints_start_at_the_object_to_move() -> None:
+    with SimEnv("drawer", render=False) as env:
+        env.reset(1)
+        goal, reason = env.task.user_goal(env.physics)
+        banana = env.physics.data.body("banana").xpos
+        assert reason == "go to the banana" and np.allclose(goal[:2], banana[:2])
+    with SimEnv("sponge_swap", render=False) as env:
+        env.reset(2)
+        goal, reason = env.task.user_goal(env.physics)
+        blue = env.physics.data.body("sponge_blue").xpos
+        assert reason == "go to the sponge_blue" and np.allclose(goal[:2], blue[:2])
+        assert set(env.task.layout()) == {f"plate{i}_{a}" for i in range(3) for a in "xy"}

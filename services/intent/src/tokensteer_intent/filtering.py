@@ -50,9 +50,10 @@ class FilterSettings(BaseModel):
     screen_up: Literal["forward", "up"] = "forward"
     """Where a screen-frame cursor's +y goes in the base frame (its +x is always `right`)."""
     magnitude: float = Field(default=0.5, gt=0.0, le=2.0)
-    """Speed (m/s) for discrete and `normalized` input; `m/s` input keeps its own speed."""
+    """Speed (m/s) for discrete and `normalized` input; `m/s` input and a press that names its
+    speed keep their own."""
     max_magnitude: float = Field(default=1.0, gt=0.0, le=2.0)
-    """Upper bound on the magnitude of `m/s` input."""
+    """Upper bound on the magnitude of `m/s` input and of a press's own speed."""
 
     @model_validator(mode="after")
     def _hysteresis(self) -> FilterSettings:
@@ -150,7 +151,7 @@ class DirectionGate:
             self.kalman.reset()
             unit = np.asarray(DIRECTION_VECTORS[sample.direction])
             confidence = sample.confidence
-            magnitude = self.s.magnitude
+            magnitude = min(sample.magnitude, self.s.max_magnitude) if sample.magnitude is not None else self.s.magnitude
             dwell = self.s.dwell_discrete_s
         else:
             v = self.kalman.update(to_base(sample, self.s.screen_up), stamp)

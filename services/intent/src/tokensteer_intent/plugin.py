@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
+from tokensteer_proto.clock import Clock, WallClock
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import Message, RawIntentSample
 
@@ -36,10 +37,13 @@ class IntentInput:
     kind: str
     """`discrete` (a direction with a confidence), `continuous` (a velocity) or `release`."""
     source_stamp: float
-    """When the source produced the sample, in seconds (wall clock unless documented otherwise)."""
+    """When the source produced the sample, in seconds (`PluginContext.clock`: the wall clock, or
+    sim time when the service runs on it)."""
     direction: str | None = None
     """For `discrete`: one of left, right, forward, back, up, down."""
     confidence: float = 1.0
+    magnitude: float | None = None
+    """For `discrete`: the speed (m/s) this press asks for (None: the filter's `magnitude`)."""
     velocity: Sequence[float] | None = None
     """For `continuous`: 2-D or 3-D velocity in `frame` and `units`."""
     frame: str = "base"
@@ -48,8 +52,10 @@ class IntentInput:
     """`m/s` or `normalized`."""
 
     @classmethod
-    def discrete(cls, direction: str, confidence: float = 1.0, stamp: float | None = None) -> IntentInput:
-        return cls("discrete", time.time() if stamp is None else stamp, direction=direction, confidence=confidence)
+    def discrete(cls, direction: str, confidence: float = 1.0, stamp: float | None = None,
+                 magnitude: float | None = None) -> IntentInput:
+        return cls("discrete", time.time() if stamp is None else stamp, direction=direction, confidence=confidence,
+                   magnitude=magnitude)
 
     @classmethod
     def continuous(
@@ -90,6 +96,10 @@ class PluginContext:
     stop: threading.Event = field(default_factory=threading.Event)
     """Set when the service shuts down: `samples()` should return soon after."""
     subscriber: Callable[[str, type[Message]], Latest[Any]] | None = None
+    clock: Clock = field(default_factory=WallClock)
+    """The service's clock: stamp samples with `clock.now()` and wait with `clock.sleep(s, stop)`,
+    so the plugin follows sim time when the service does (a plugin that uses `time` directly keeps
+    the wall clock and is not waited for at a lockstep clock sync)."""
 
     def subscribe(self, key: str, model: type[M]) -> Latest[M]:
         """Follow the newest `model` message on `key` (e.g. `keys.robot_state` for an oracle)."""

@@ -36,13 +36,13 @@ class SampleValidator:
             if item.source != source:
                 raise IntentError(f"{source}: sample claims source {item.source!r}")
             fields = {
-                "kind": item.kind, "direction": item.direction, "confidence": item.confidence,
+                "kind": item.kind, "direction": item.direction, "confidence": item.confidence, "magnitude": item.magnitude,
                 "velocity": None if item.velocity is None else tuple(item.velocity.tolist()),
                 "frame": item.frame, "units": item.units, "source_stamp": item.source_stamp,
             }
         elif isinstance(item, IntentInput):
             fields = {
-                "kind": item.kind, "direction": item.direction, "confidence": item.confidence,
+                "kind": item.kind, "direction": item.direction, "confidence": item.confidence, "magnitude": item.magnitude,
                 "velocity": item.velocity, "frame": item.frame, "units": item.units,
                 "source_stamp": item.source_stamp,
             }
@@ -72,6 +72,12 @@ class SampleValidator:
         conf = f["confidence"]
         if not isinstance(conf, (int, float)) or not math.isfinite(conf) or not 0.0 <= conf <= 1.0:
             raise IntentError(f"{source}: confidence {conf!r} is not in [0, 1]")
+        mag = f["magnitude"]
+        if mag is not None:
+            if f["kind"] != "discrete":
+                raise IntentError(f"{source}: a {f['kind']} sample carries no magnitude")
+            if not isinstance(mag, (int, float)) or not math.isfinite(mag) or not 0.0 < mag <= 2.0:
+                raise IntentError(f"{source}: magnitude {mag!r} m/s is not in (0, 2]")
         if f["kind"] == "discrete":
             if f["direction"] not in DIRECTION_VECTORS:
                 raise IntentError(

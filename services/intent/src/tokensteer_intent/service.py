@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
+from tokensteer_proto.clock import SimClock
 from tokensteer_proto.errors import IntentError
-from tokensteer_proto.messages import DirectionIntent, Message, RawIntentSample
+from tokensteer_proto.messages import DirectionIntent, Message, RawIntentSample, SimTime
 from tokensteer_proto.runtime import Inbox, Service
 from tokensteer_proto.settings import ServiceSettings
 
@@ -101,7 +102,7 @@ class IntentService(Service):
             self._plugin_failed(failure)
         for item in loaded:
             ctx = PluginContext(item.name, self.settings.plugin_options.get(item.name, {}), self.keys, self.log,
-                                subscriber=self._plugin_subscribe)
+                                subscriber=self._plugin_subscribe, clock=self.clock)
             try:
                 item.plugin.start(ctx)
             except Exception as exc:
@@ -114,6 +115,8 @@ class IntentService(Service):
             self._threads[item.name] = thread
             thread.start()
             self.log.info("plugin started", extra={"plugin": item.name, "origin": item.origin})
+        if isinstance(self.clock, SimClock):
+            self.serve(self.keys.clock_sync(self.name), SimTime, self.on_clock_sync)
         self._update_health()
 
     def teardown(self) -> None:
@@ -145,7 +148,7 @@ class IntentService(Service):
     def _enqueue(self, name: str, obj: object, ctx: PluginContext) -> bool:
         while not ctx.stop.is_set():
             try:
-                self._queue.put((name, obj, time.time()), timeout=0.1)
+                self._queue.put((name, obj, self.clock.now()), timeout=0.1)
                 self.wake()  # handled at once, not at the next tick
                 return True
             except queue.Full:
@@ -166,7 +169,26 @@ class IntentService(Service):
             self._health_pending = False
             self._update_health()
         self.poll()
-        self._send(self.pipeline.poll(time.time()))
+        self._send(self.pipeline.poll(self.clock.now()))
+
+    def on_clock_sync(self, request: SimTime) -> SimTime:
+        """Lockstep: move to the sim's time, let every clock-driven plugin act at it (until each one
+        sleeps past it), handle what they produced, then answer: the intent for this time is out."""
+        assert isinstance(self.clock, SimClock)
+        self.process_pending()  # what the sim published before this time (state, events) is in
+        self.clock.advance(request.time)
+        deadline = time.monotonic() + self.settings.sync_timeout_s
+        while True:
+            settled = self.clock.wait_settled(list(self._threads.values()), request.time, 0.01)
+            self.poll()  # after the check: a settled plugin has queued all it will at this time
+            if settled:
+                break
+            if time.monotonic() > deadline:
+                self.count("clock_sync_timeouts")
+                self.log.warning("plugins did not settle at a clock sync", extra={"time": request.time})
+                break
+        self._send(self.pipeline.poll(request.time))
+        return self.message(SimTime, time=request.time, step=request.step, episode_id=request.episode_id)
 
     def _handle(self, name: str, obj: object, received: float) -> None:
         if obj is _ENDED:

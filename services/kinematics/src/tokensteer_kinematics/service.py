@@ -6,6 +6,8 @@ at `publish_hz` from the newest robot state until it is released or goes quiet f
 `intent_hold_s`, which is announced with a SteeringRelease (so the policy stops injecting at once
 instead of at the tokens' expiry); every message expires `ttl_s` after it is made. Bad intents, a missing or
 unusable spec and stale robot state are typed errors: counted (by error class), logged, never fatal.
+With `use_sim_time` all of these times are sim time, and in lockstep the sim's clock sync makes the
+tokens of each new instant from its new robot state before the sim goes on.
 """
 
 from __future__ import annotations
@@ -15,8 +17,9 @@ import time
 import numpy as np
 from pydantic import Field
 
+from tokensteer_proto.clock import SimClock
 from tokensteer_proto.errors import SpecMismatchError, StaleError, TokensteerError
-from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState, SteeringRelease
+from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState, SimTime, SteeringRelease
 from tokensteer_proto.robot import CONTROL_HZ
 from tokensteer_proto.runtime import Service
 from tokensteer_proto.settings import ServiceSettings
@@ -56,6 +59,7 @@ class KinematicsService(Service):
     """Publishes SteeringTokens for the active DirectionIntent."""
 
     name = "kinematics"
+    clock_upstream = ("intent",)
     settings: KinematicsSettings
 
     def __init__(self, settings: KinematicsSettings, model: PandaModel | None = None) -> None:
@@ -69,6 +73,8 @@ class KinematicsService(Service):
         self._next_spec_try = 0.0
         self._intent: DirectionIntent | None = None
         self._intent_at = 0.0
+        self._steered_at = float("-inf")
+        self._synced_at = float("-inf")
         self._last_error = ""
 
     @property
@@ -80,6 +86,8 @@ class KinematicsService(Service):
         self.subscribe(self.keys.intent_direction, DirectionIntent, self.on_intent)
         self.subscribe(self.keys.policy_spec, PolicySpec, self.on_spec, fifo=True)
         self._state = self.subscribe(self.keys.robot_state, RobotState)
+        if isinstance(self.clock, SimClock):
+            self.serve(self.keys.clock_sync(self.name), SimTime, self.on_clock_sync)
         self.set_health("degraded", "waiting for the policy spec")
 
     # ----- spec ---------------------------------------------------------------------------
@@ -121,7 +129,7 @@ class KinematicsService(Service):
         except TokensteerError as exc:
             self._failed(exc)
             raise
-        previous, self._intent, self._intent_at = self._intent, intent, time.monotonic()
+        previous, self._intent, self._intent_at = self._intent, intent, self.clock.monotonic()
         if not _same_command(previous, intent):
             self._steer()  # a new command is steered at once; a repeat only keeps it alive
 
@@ -129,12 +137,31 @@ class KinematicsService(Service):
         if self._spec is None and time.monotonic() >= self._next_spec_try:
             self._fetch_spec()
         if self._intent is not None:
-            if time.monotonic() - self._intent_at > self.settings.intent_hold_s:
+            if self.clock.monotonic() - self._intent_at > self.settings.intent_hold_s:
                 self._intent = None
                 self.count("intent_expired")
                 self._release("expired")
                 return
-            self._steer()
+            # on sim time, once per publish period of sim time: nothing is re-made while time stands still
+            if not isinstance(self.clock, SimClock) or self.clock.monotonic() - self._steered_at >= 1.0 / self.settings.publish_hz - 1e-9:
+                self._steer()
+
+    def on_clock_sync(self, request: SimTime) -> SimTime:
+        """Lockstep: move to this time, take in the intent service's intent for it (and the state
+        that came before), make this instant's tokens from its state (if steering), then answer.
+        Asked again for the same time (the policy does, before it decodes), it only answers: its
+        answer follows the tokens on their way."""
+        assert isinstance(self.clock, SimClock)
+        if request.time <= self._synced_at:
+            return self.message(SimTime, time=request.time, step=request.step, episode_id=request.episode_id)
+        self.clock.advance(request.time)
+        self.sync_upstream(request)
+        if self._spec is None:
+            self._next_spec_try = 0.0  # ask now: this instant's tokens need it
+        self._steered_at = float("-inf")
+        self.tick(request.time)
+        self._synced_at = request.time
+        return self.message(SimTime, time=request.time, step=request.step, episode_id=request.episode_id)
 
     def _steer(self) -> None:
         intent = self._intent
@@ -149,11 +176,13 @@ class KinematicsService(Service):
             tokens = steering_tokens(
                 intent.direction, intent.vector, intent.magnitude, state.joint_position, state.gripper_position,
                 self._spec, sender=self.sender, seq=self.next_seq(), ttl_s=self.settings.ttl_s,
-                episode_id=state.episode_id, model=self._model, limits=self._limits, fit_range=self.settings.fit_range,
+                episode_id=state.episode_id, now=self.clock.now(), model=self._model, limits=self._limits,
+                fit_range=self.settings.fit_range,
             )
         except TokensteerError as exc:
             self._failed(exc, quiet=True)
             return
+        self._steered_at = self.clock.monotonic()
         self.publish(self.keys.steering_tokens, tokens)
         self._last_error = ""
         if tokens.speed_scale < 0.999:

@@ -3,7 +3,8 @@
 - `keys.policy_spec` (queryable, bodiless): the PolicySpec; also published at start and whenever
   the engine changes (`swap_engine`).
 - `keys.policy_infer` (queryable): Observation -> ActionChunk. The newest SteeringTokens (a newer
-  message supersedes older ones) are injected only if unexpired (now <= expires), built for the
+  message supersedes older ones) are injected only if unexpired
+  (now <= expires, on the service's clock: sim time with `use_sim_time`), built for the
   current spec_version, for this episode (or for no particular episode), of the spec's shape and
   with ids in the FAST range, and not withdrawn by a later SteeringRelease (`keys.steering_release`);
   otherwise the decode is unsteered.
@@ -14,12 +15,11 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
-from tokensteer_proto.messages import (MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SteeringControl,
-                                      SteeringRelease, SteeringTokens)
+from tokensteer_proto.clock import SimClock
+from tokensteer_proto.messages import (MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SimTime,
+                                      SteeringControl, SteeringRelease, SteeringTokens)
 from tokensteer_proto.runtime import Service
 
 from .engine import PROMPT_FORMAT, PolicyEngine
@@ -28,6 +28,7 @@ from .settings import PolicySettings
 
 class PolicyService(Service):
     name = "policy"
+    clock_upstream = ("kinematics",)
     tick_hz = 10.0
     settings: PolicySettings
 
@@ -49,8 +50,10 @@ class PolicyService(Service):
     # ------------------------------------------------------------------ setup
     def setup(self) -> None:
         self.serve(self.keys.policy_spec, None, self.on_spec)
-        # a query that waited behind a slow decode is not decoded: the sim has given up on it by then
-        self.serve(self.keys.policy_infer, Observation, self.on_infer, max_wait_s=self.settings.infer_max_wait_s)
+        # a query that waited behind a slow decode is not decoded: the sim has given up on it by then.
+        # On sim time nobody gives up (a lockstep sim waits for its answer), so none is stale.
+        max_wait = None if self.settings.use_sim_time else self.settings.infer_max_wait_s
+        self.serve(self.keys.policy_infer, Observation, self.on_infer, max_wait_s=max_wait)
         # polled (no handler) so that an inference always sees what arrived before it
         self._control_in = self.subscribe(self.keys.policy_control, SteeringControl, fifo=True)
         self._steering_in = self.subscribe(self.keys.steering_tokens, SteeringTokens, fifo=True)
@@ -130,7 +133,7 @@ class PolicyService(Service):
             return None, "disabled"
         if tok is None:
             return None, "none"
-        now = time.time() if now is None else now
+        now = self.clock.now() if now is None else now
         if now > tok.expires:
             return None, "expired"
         if tok.spec_version != self.engine.spec_version:
@@ -144,6 +147,8 @@ class PolicyService(Service):
         return tok, "ok"
 
     def on_infer(self, obs: Observation) -> ActionChunk:
+        if isinstance(self.clock, SimClock):  # lockstep: the steering made for this instant is in first
+            self.sync_upstream(self.message(SimTime, time=obs.stamp, step=obs.step, episode_id=obs.episode_id))
         self._pump()
         tok, why = self.usable_steering(obs)
         self.count(f"steering_{why}")

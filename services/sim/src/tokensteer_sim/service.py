@@ -19,11 +19,13 @@ from typing import Any
 import numpy as np
 from tokensteer_proto import codec
 from tokensteer_proto import robot
+from tokensteer_proto.clock import SimClock
 from tokensteer_proto.errors import DecodeError, TokensteerError
 from tokensteer_proto.messages import (ActionChunk, CameraFrames, EpisodeCommand, EpisodeEvent, Observation, PolicySpec,
-                                      RobotState, SceneState, SteeringRelease, SteeringTokens)
+                                       RobotState, SceneState, SimTime, SteeringRelease, SteeringTokens, UserGoal)
 from tokensteer_proto.runtime import QueryError, Service
 
+from .clock import LockstepSync, SimTimeSource
 from .control import check_chunk
 from .env import SimEnv
 from .errors import EpisodeError, RenderError
@@ -76,6 +78,7 @@ class Episode:
 
 class SimService(Service):
     name = "sim"
+    clock_source = True
     settings: SimSettings
 
     def __init__(self, settings: SimSettings) -> None:
@@ -89,6 +92,9 @@ class SimService(Service):
         self._watch = SteeringWatch()
         self._view = ViewSource(settings.view_size)
         self._next_view_at = 0.0
+        self.sim_time = SimTimeSource(self.clock if isinstance(self.clock, SimClock) else None)
+        self._sync = LockstepSync(self.keys, settings.clock_followers, settings.sync_timeout_s + 1.0,
+                                  self.query, self.count, lambda line: self.log.warning(line))
 
     # ----- lifecycle ------------------------------------------------------------------------
     def setup(self) -> None:
@@ -154,6 +160,8 @@ class SimService(Service):
         timeout = self.settings.policy_spec_timeout_s
         if timeout <= 0:
             return None
+        if self.settings.lockstep:  # sim time waits for the policy: a slow answer must not change the episode
+            timeout = max(timeout, self.settings.lockstep_timeout_s)
         try:
             spec = self.query(self.keys.policy_spec, None, PolicySpec, timeout_s=timeout)
         except (QueryError, DecodeError) as exc:
@@ -169,6 +177,7 @@ class SimService(Service):
         width, height = self.settings.camera_size(spec)
         env = self._env_for(cmd.task, (width, height))
         env.reset(cmd.seed, cmd.instruction)  # TaskError (bad instruction) -> error reply, nothing starts
+        self.sim_time.start_episode()
         self._episodes += 1
         episode_id = f"{cmd.task}-s{cmd.seed}-{int(time.time())}-{self._episodes}"[:64]
         recorder = None
@@ -177,11 +186,13 @@ class SimService(Service):
         self.episode = Episode(episode_id, cmd.task, cmd.seed, env.instruction, cmd.max_steps or self.settings.max_steps,
                                self.settings.execute_for(spec), recorder=recorder,
                                next_step_at=time.monotonic() + CONTROL_PERIOD)
-        event = self._event("started", {"width": width, "height": height, "execute_steps": self.episode.execute_steps})
+        event = self._event("started", {**cmd.detail, **env.task.layout(), "width": width, "height": height,
+                                        "execute_steps": self.episode.execute_steps})
         self.publish(self.keys.sim_events, event)
         self._watch.reset()
         self._publish_state(self.episode)
         self._publish_view(self.episode)
+        self._publish_clock(self.episode)
         return event
 
     def _event(self, kind: str, detail: dict[str, Any] | None = None) -> EpisodeEvent:
@@ -250,6 +261,8 @@ class SimService(Service):
         if not ep.actions and ep.pending is None and self.episode is ep:
             self._request_chunk(ep)
             return
+        if self.settings.lockstep and not ep.actions:
+            return  # lockstep: sim time stands still until the chunk is here
         if self.settings.real_time:
             if mono < ep.next_step_at:
                 return
@@ -270,8 +283,8 @@ class SimService(Service):
         self._token += 1
         token = self._token
         sent = time.monotonic()
-        ep.pending = Pending(token, env.step_count, sent, sent + self.settings.chunk_timeout_s,
-                             time.time() + self.settings.chunk_timeout_s, ext, wrist)
+        ep.pending = Pending(token, env.step_count, sent, sent + self.settings.chunk_deadline_s,
+                             time.time() + self.settings.chunk_deadline_s, ext, wrist)
         replies = self._replies
 
         def on_reply(reply: Any) -> None:  # zenoh thread: enqueue only
@@ -283,7 +296,7 @@ class SimService(Service):
             except Exception:
                 pass
 
-        self.session.get(self.keys.policy_infer, on_reply, payload=codec.encode(obs), timeout=self.settings.chunk_timeout_s)
+        self.session.get(self.keys.policy_infer, on_reply, payload=codec.encode(obs), timeout=self.settings.chunk_deadline_s)
         self.count("queries")
 
     def _collect_replies(self, ep: Episode) -> None:
@@ -329,7 +342,7 @@ class SimService(Service):
                 "reason": reason[:200], "noticed_wall": time.time(),
                 "deadline_wall": deadline_wall if deadline_wall is not None else time.time()}))
         ep.holding = True
-        if not self.settings.real_time:
+        if self.settings.lockstep or not self.settings.real_time:
             self._control_step(ep, None)
 
     def _control_step(self, ep: Episode, action: np.ndarray | None) -> None:
@@ -344,6 +357,7 @@ class SimService(Service):
                 ext, wrist = env.cameras.both(env.physics.data)
             ep.first_images = None
         env.step(action, hold=hold)
+        self.sim_time.step()
         executed = np.r_[env.physics.last_velocity_cmd, env.physics.gripper_cmd]
         chunk = ep.chunk
         if ep.recorder is not None:
@@ -363,6 +377,22 @@ class SimService(Service):
         elif env.step_count >= ep.max_steps:
             self._publish_view(ep)
             self._end("timeout")
+        self._publish_clock(ep)  # after an end event: the followers see the episode end at its last instant
+
+    def _publish_clock(self, ep: Episode) -> None:
+        """After a step (or the start): the task's hint for a simulated user, then the new sim time;
+        in lockstep, wait until every clock follower has caught up with it."""
+        env = self.env
+        assert env is not None
+        hint = env.task.user_goal(env.physics)
+        if hint is not None:
+            goal, reason = hint
+            self.publish(self.keys.user_goal, self.message(UserGoal, episode_id=ep.episode_id, step=env.step_count,
+                                                           goal=goal, reason=reason[:512]))
+        now = self.message(SimTime, time=self.sim_time.time, step=env.step_count, episode_id=ep.episode_id)
+        self.publish(self.keys.clock, now)
+        if self.settings.lockstep:
+            self._sync(now)
 
     def _publish_state(self, ep: Episode | None, holding: bool = False, chunk: ActionChunk | None = None) -> None:
         """RobotState after a step; `chunk` is the chunk whose action was just executed."""

@@ -30,6 +30,15 @@ class SimSettings(ServiceSettings):
     spec asks for (the embedded policy: 4), else `DEFAULT_EXECUTE_STEPS` (DROID: 8 of 10)."""
     chunk_timeout_s: float = Field(default=0.5, gt=0.0, le=30.0)
     """Deadline for the policy's chunk, from when the observation is sent; past it the arm holds."""
+    lockstep: bool = False
+    """Sim time waits for the policy: no step is taken while a chunk is on its way (the deadline is
+    `lockstep_timeout_s`), and after every step each of `clock_followers` catches up with the new
+    sim time before the sim goes on. A seed then gives the same episode at 15 Hz wall clock, as fast
+    as possible, or in-process (`tokensteer eval`). For experiments; run the others with `use_sim_time`."""
+    lockstep_timeout_s: float = Field(default=30.0, gt=0.0, le=600.0)
+    """Lockstep: wall-clock deadline for a chunk (past it the arm holds a step and asks again)."""
+    clock_followers: list[str] = Field(default_factory=lambda: ["intent", "kinematics"])
+    """Lockstep: services to sync at every step, in pipeline order (an absent one is skipped)."""
     max_steps: int = Field(default=600, ge=1, le=100_000)
     """Episode timeout in control steps when the start command does not set one (DROID: 600)."""
     record: bool = False
@@ -58,6 +67,11 @@ class SimSettings(ServiceSettings):
         """(width, height) to render at: these settings, else the policy's training size, else the default."""
         h, w = spec.image_size if spec is not None and spec.image_size else (DEFAULT_IMAGE_SIDE, DEFAULT_IMAGE_SIDE)
         return self.width or w, self.height or h
+
+    @property
+    def chunk_deadline_s(self) -> float:
+        """How long a chunk may take (wall clock) before the arm holds."""
+        return self.lockstep_timeout_s if self.lockstep else self.chunk_timeout_s
 
     def execute_for(self, spec: PolicySpec | None) -> int:
         """Actions of each chunk to run open loop: this setting, else the policy's, else the default."""

@@ -82,6 +82,16 @@ class Task(ABC):
         """Episode facts for experiments (e.g. which block was picked); flat, JSON-able values."""
         return {}
 
+    def layout(self) -> dict[str, float]:
+        """Where the episode's objects start (flat `<object>_x`/`_y` keys, m, base frame), for
+        figures and simulated users; reported in the `started` event."""
+        return {}
+
+    def user_goal(self, physics: Physics) -> tuple[np.ndarray | None, str] | None:
+        """Where a person steering this task would push the tool now, and why (None: let the
+        policy act), for the simulated user; None from a task that gives no such hint."""
+        return None
+
     def path_metrics(self) -> dict[str, float]:
         """End-effector path length and the paper's path efficiency (its appendix): |end - start| / travelled."""
         length, efficiency = path_efficiency(self.ee_path)

@@ -7,6 +7,7 @@ from typing import Any
 import mujoco
 import numpy as np
 from tokensteer_proto.messages import DIRECTION_VECTORS
+from tokensteer_proto.robot import CONTROL_HZ
 
 from ..errors import TaskError
 from ..experts import WaypointExpert, grasp_yaw, pick_and_place
@@ -24,6 +25,10 @@ the start and a steering direction points straight at its block."""
 RING = 0.15
 DIRECTIONS = {name: DIRECTION_VECTORS[name][:2] for name in ("forward", "back", "left", "right")}
 """Where each block stands from the bowl, horizontally (the steering directions' x-y)."""
+HEADING_STEPS = 5
+"""The simulated user judges where the tool is heading from its last third of a second."""
+NEAR = 0.03
+"""A simulated user lets the policy act once the tool is this close (horizontally) to its goal (m)."""
 
 
 def body_yaw(physics: Physics, body: str) -> float:
@@ -121,6 +126,29 @@ class _BlockTask(Task):
         _, to_pick = path_efficiency(self.ee_path[: pick + 1]) if pick is not None else (0.0, 0.0)
         return {**super().path_metrics(), "pick_path_efficiency": to_pick}
 
+    def layout(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        names = (["bowl"] if self.has_bowl else []) + list(self.blocks)
+        for name in names:
+            p = body_pos(self.physics, name)
+            out[f"{name}_x"], out[f"{name}_y"] = round(float(p[0]), 5), round(float(p[1]), 5)
+        return out
+
+    def heading(self, physics: Physics) -> str | None:
+        """The block the tool is heading for, as a watching user would judge it: the one nearest
+        where the tool will be in a second at its recent horizontal speed, or the one it hovers over
+        (within 5 cm) when it barely moves; None while it hovers over none."""
+        if len(self.ee_path) <= HEADING_STEPS:
+            return None
+        tool = physics.tool_pos[:2]
+        v = (self.ee_path[-1][:2] - self.ee_path[-1 - HEADING_STEPS][:2]) * (CONTROL_HZ / HEADING_STEPS)
+        blocks = {n: body_pos(physics, n)[:2] for n in self.blocks}
+        if float(np.linalg.norm(v)) < 0.03:  # m/s: hovering, or going down
+            near = min(blocks, key=lambda n: np.linalg.norm(blocks[n] - tool))
+            return near if np.linalg.norm(blocks[near] - tool) < 0.05 else None
+        ahead = tool + v * 1.0
+        return min(blocks, key=lambda n: np.linalg.norm(blocks[n] - ahead))
+
 
 @register
 class BlockBowl(_BlockTask):
@@ -200,6 +228,19 @@ class LanguageBlocks(_BlockTask):
 
     def info(self) -> dict[str, Any]:
         return {"picked": self.picked, "target": self.target, "target_direction": self.direction_of[self.target]}
+
+    def user_goal(self, physics: Physics) -> tuple[np.ndarray | None, str]:
+        """The paper's operator: steer toward the named block only while the tool heads to (or
+        holds) another one, level at the tool's height; otherwise let the policy act."""
+        if self.picked == self.target:
+            return None, "holding the named block"
+        heading = self.picked or self.heading(physics)
+        if heading is None or heading == self.target:
+            return None, "not heading to a wrong block"
+        target, tool = body_pos(physics, self.target), physics.tool_pos
+        if np.linalg.norm(target[:2] - tool[:2]) < NEAR:
+            return None, "over the named block"
+        return np.array([target[0], target[1], tool[2]]), f"{'holding' if self.picked else 'heading to'} {heading}"
 
 
 @register

@@ -15,6 +15,9 @@ from .blocks import body_pos, body_yaw
 
 CLOSED_TOL = 0.008
 """The drawer counts as fully closed within 8 mm of its stop."""
+NEAR = 0.03
+"""The simulated user lets the policy act once the tool is this close (horizontally) to its goal (m)."""
+PUSH_Z = 0.045
 
 
 @register
@@ -67,20 +70,48 @@ class Drawer(Task):
     def info(self) -> dict[str, Any]:
         return {"drawer_opening": self.opening(self.physics)}
 
-    def expert(self, physics: Physics, rng: np.random.Generator) -> Expert:
-        def drop_point(p: Physics) -> np.ndarray:
-            d = p.data.body(self.drawer)
-            # centre of the part of the drawer that sticks out of the cabinet
-            out = self.opening(p)
-            return d.xpos + d.xmat.reshape(3, 3) @ np.array([max(out / 2, 0.04), 0.0, 0.0])
+    def layout(self) -> dict[str, float]:
+        cab, banana_xy = self.physics.data.body(self.cabinet).xpos, body_pos(self.physics, "banana")
+        return {"cabinet_x": round(float(cab[0]), 5), "cabinet_y": round(float(cab[1]), 5),
+                "banana_x": round(float(banana_xy[0]), 5), "banana_y": round(float(banana_xy[1]), 5)}
 
+    def drop_point(self, p: Physics) -> np.ndarray:
+        """Centre of the part of the open drawer that sticks out of the cabinet."""
+        d = p.data.body(self.drawer)
+        return d.xpos + d.xmat.reshape(3, 3) @ np.array([max(self.opening(p) / 2, 0.04), 0.0, 0.0])
+
+    def user_goal(self, physics: Physics) -> tuple[np.ndarray | None, str]:
+        """What the paper's users did: bring the tool over the banana and let the policy grasp it,
+        carry it over the open drawer and let the policy drop it, then go behind the drawer front,
+        down, and push it shut."""
+        tool = physics.tool_pos
+        level = float(np.clip(tool[2], 0.10, 0.25))
+        in_drawer = self.banana_in_drawer(physics)
+        if in_drawer and self.opening(physics) < CLOSED_TOL:
+            return None, "done"
+        if not in_drawer:
+            held = physics.grasped(self.banana_geoms)
+            goal = self.drop_point(physics) if held else body_pos(physics, "banana")
+            if np.linalg.norm(goal[:2] - tool[:2]) < NEAR:
+                return None, "over the drawer: the policy drops" if held else "over the banana: the policy grasps"
+            return np.array([goal[0], goal[1], level]), "carry the banana to the drawer" if held else "go to the banana"
+        front = physics.data.geom(f"{self.cabinet}_front").xpos
+        cab = physics.data.body(self.cabinet).xpos
+        behind = np.array([front[0] - 0.05, cab[1], PUSH_Z])
+        if tool[2] < 0.07 and abs(tool[1] - cab[1]) < NEAR and tool[0] < front[0]:  # low, at the front: push
+            return np.array([cab[0] - 0.02, cab[1], PUSH_Z]), "push the drawer shut"
+        if np.linalg.norm(behind[:2] - tool[:2]) > NEAR:
+            return np.array([behind[0], behind[1], max(tool[2], 0.18)]), "go behind the drawer front"
+        return behind, "go down behind the drawer front"
+
+    def expert(self, physics: Physics, rng: np.random.Generator) -> Expert:
         def front(p: Physics) -> np.ndarray:
             return p.data.geom(f"{self.cabinet}_front").xpos.copy()
 
         wps = pick_and_place(
             obj_pos=lambda p: body_pos(p, "banana"),
             obj_yaw=lambda p: grasp_yaw(body_yaw(p, "banana") + np.pi / 2, np.pi),
-            place_pos=drop_point,
+            place_pos=self.drop_point,
             grasp_z=0.018,
             place_z=0.15,
             place_yaw=lambda p: np.pi / 2,

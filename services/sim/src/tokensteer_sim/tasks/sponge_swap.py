@@ -28,6 +28,8 @@ SPONGE = (0.045, 0.03, 0.0175)
 SPONGES = ("sponge_blue", "sponge_orange")
 ARRANGEMENTS = list(permutations(range(3), 2))
 """(plate of the blue sponge, plate of the orange sponge): the six start states."""
+NEAR = 0.03
+"""The simulated user lets the policy act once the tool is this close (horizontally) to its goal (m)."""
 
 
 @register
@@ -98,6 +100,34 @@ class SpongeSwap(Task):
 
     def info(self) -> dict[str, Any]:
         return {"stage": self.stage, "start_blue": self.start[0], "start_orange": self.start[1]}
+
+    def layout(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for i, xy in enumerate(self.plate_xy):
+            out[f"plate{i}_x"], out[f"plate{i}_y"] = round(float(xy[0]), 5), round(float(xy[1]), 5)
+        return out
+
+    def moves(self) -> list[tuple[int, int]]:
+        """The three moves (sponge index, plate) of the swap, in the order the episode took (blue first
+        until a move decides it)."""
+        a = self.order if self.order is not None else 0
+        b = 1 - a
+        return [(a, self.empty), (b, self.start[a]), (a, self.start[b])]
+
+    def user_goal(self, physics: Physics) -> tuple[np.ndarray | None, str]:
+        """A user who remembers the plan: over the sponge to move next (the policy grasps), then
+        over its plate (the policy places)."""
+        if self.stage >= 3:
+            return None, "done"
+        sponge_i, plate_i = self.moves()[self.stage]
+        sponge = SPONGES[sponge_i]
+        tool = physics.tool_pos
+        held = physics.grasped(self.geoms[sponge])
+        goal = self.plate_xy[plate_i] if held else body_pos(physics, sponge)[:2]
+        if np.linalg.norm(goal - tool[:2]) < NEAR:
+            return None, f"over plate {plate_i}: the policy places" if held else f"over the {sponge}: the policy grasps"
+        what = f"carry the {sponge} to plate {plate_i}" if held else f"go to the {sponge}"
+        return np.array([goal[0], goal[1], float(np.clip(tool[2], 0.10, 0.25))]), what
 
     def expert(self, physics: Physics, rng: np.random.Generator, first: str | None = None) -> Expert:
         """Three pick-and-place moves; `first` names the sponge to move first (default: blue)."""
