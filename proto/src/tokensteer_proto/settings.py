@@ -103,8 +103,10 @@ class ServiceSettings(BaseSettings):
     use_sim_time: bool = False
     """Act on the sim's clock (`keys.clock`) instead of the wall clock, like ROS 2's `use_sim_time`:
     stamps, expiry, freshness, dwell and release timers all follow sim time (`clock.py`)."""
-    sync_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
-    """With sim time: longest (wall) wait for this service's own threads at a lockstep clock sync."""
+    sync_timeout_s: float = Field(default=10.0, gt=0.0, le=60.0)
+    """With sim time: longest (wall) wait for this service's own threads at a lockstep clock sync.
+    Past it the sync is answered anyway (counted `clock_sync_timeouts`) and the episode may differ
+    from an unhurried one: generous, because a loaded machine can starve a plugin thread for seconds."""
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
 
     @field_validator("namespace", "instance")

@@ -247,8 +247,8 @@ def test_on_sim_time_a_clock_sync_answers_once_the_episode_user_has_acted():
     lasts 15 syncs however long they take on the wall clock, and the press carries its speed."""
     from tokensteer_proto.messages import EpisodeEvent, SimTime
 
-    settings = _settings(unique_namespace(), "scripted", use_sim_time=True, plugin_options={"scripted": {
-        "on_episode": True, "mode": "script"}})
+    settings = _settings(unique_namespace(), "scripted", use_sim_time=True, sync_timeout_s=30.0, plugin_options={"scripted": {
+        "on_episode": True, "mode": "script"}})  # a loaded machine can starve the plugin's thread for seconds
     with IntentService(settings) as svc:
         listener = Listener(svc)
         try:

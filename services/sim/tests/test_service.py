@@ -263,6 +263,9 @@ def test_lockstep_waits_for_the_policy_and_syncs_followers_in_order(rig) -> None
         wait_until_seen(sim, "kinematics")
         client.command(action="start", task="block_bowl", seed=0, max_steps=10)
         end = client.wait_for("timeout", timeout=30)
+        deadline = time.monotonic() + 10.0  # the last step's syncs follow its end event
+        while len(calls) < 22 and time.monotonic() < deadline:
+            time.sleep(0.01)
     assert end.detail["holds"] == 0 and not [e for e in client.events if e.kind == "hold"]
     assert [o.step for o in policy.observations] == [0, 8]
     base = calls[0][1]
