@@ -45,6 +45,12 @@ ACTION_DIM = 8
 """7 joint velocities + 1 gripper position (0 open, 1 closed)."""
 
 
+def state_vector(joint_position, gripper: float) -> np.ndarray:
+    """The policy's proprioception: 7 joint positions + gripper closure (0 open, 1 closed), float64.
+    Recorded demonstrations, the training data and the policy's prompt all use this one layout."""
+    return np.concatenate([np.asarray(joint_position, dtype=np.float64).reshape(7), [float(gripper)]])
+
+
 def check_policy_spec(spec) -> None:
     """Refuse (SpecMismatchError) a policy spec (`messages.PolicySpec`) this robot cannot execute:
     another action space, action size or control rate. Kinematics and the sim both ask this."""

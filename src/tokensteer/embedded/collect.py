@@ -23,9 +23,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tokensteer_proto.robot import CONTROL_HZ
+from tokensteer_proto import robot
 
-FPS = int(CONTROL_HZ)
+FPS = int(robot.CONTROL_HZ)
 IMAGE_KEYS = ("observation.images.exterior", "observation.images.wrist")
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
@@ -117,13 +117,12 @@ def _env(task: str, size: int):
 
 def state_vector(frame) -> np.ndarray:
     """Joint positions + gripper closure: the policy's 8-D proprioception."""
-    return np.concatenate([frame.state.q, [frame.state.gripper]]).astype(np.float32)
+    return robot.state_vector(frame.state.q, frame.state.gripper).astype(np.float32)
 
 
 def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     """One perturbed expert episode; None when the expert failed under the perturbation."""
     import mujoco
-    from tokensteer_proto import robot
 
     env = _env(task, cfg.image_size)
     rng = np.random.default_rng([seed, 7])

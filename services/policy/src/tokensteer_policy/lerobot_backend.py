@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from tokensteer_proto.messages import NormStats
 from tokensteer_proto.normalize import Normalizer
+from tokensteer_proto.robot import state_vector
 
 from .model import Vocab
 from .tiny import SKIP_TOKENS, architecture, read_arch
@@ -189,7 +190,7 @@ class Pi0FastModel:
         """An `Observation` (or a Prepared, passed through) -> model inputs."""
         if isinstance(observation, Prepared):
             return observation
-        state = np.concatenate([np.asarray(observation.joint_position, dtype=np.float64), [observation.gripper_position]])
+        state = state_vector(observation.joint_position, observation.gripper_position)
         prompt = self.prompt(observation.instruction, state)
         ids = [self.bos_id] + self.tokenizer.encode(prompt, add_special_tokens=False)
         tokens = torch.tensor([ids], dtype=torch.long, device=self.device)

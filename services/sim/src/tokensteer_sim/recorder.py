@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, get_args
 
 import numpy as np
+from tokensteer_proto import robot
 from tokensteer_proto.messages import Direction
 
 DIRECTIONS = ("none", *get_args(Direction))
@@ -113,7 +114,7 @@ def frame_dict(rec: StepRecord, instruction: str) -> dict[str, Any]:
     return {
         "observation.images.exterior": rec.exterior,
         "observation.images.wrist": rec.wrist,
-        "observation.state": np.r_[rec.q, rec.gripper].astype(np.float32),
+        "observation.state": robot.state_vector(rec.q, rec.gripper).astype(np.float32),
         "observation.joint_velocity": rec.qd.astype(np.float32),
         "observation.ee_pose": rec.ee_pose.astype(np.float32),
         "action": rec.action.astype(np.float32),
