@@ -215,6 +215,8 @@ def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: Collec
 
 
 def features(size: int) -> dict:
+    """The demonstration dataset's schema. Not the sim recorder's (`tokensteer_sim.recorder.features`)
+    by design: demos hold the expert's label beside the executed action, recordings the steering."""
     img = {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
     vec = {"dtype": "float32", "shape": (8,), "names": [f"joint_{i}" for i in range(1, 8)] + ["gripper"]}
     return {IMAGE_KEYS[0]: img, IMAGE_KEYS[1]: dict(img), STATE_KEY: dict(vec), ACTION_KEY: dict(vec), EXECUTED_KEY: dict(vec)}
