@@ -12,7 +12,7 @@ import pytest
 
 from tokensteer_proto import codec, fast
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import ActionChunk, DecodeTrace, PolicySpec, SteeringControl, SteeringTokens
+from tokensteer_proto.messages import ActionChunk, DecodeTrace, PolicySpec, SteeringControl, SteeringRule, SteeringTokens
 from tokensteer_proto.testing import service_env, wait_alive
 
 pytest.importorskip("tokensteer_policy")
@@ -99,6 +99,19 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
         assert (chunk.window_start, chunk.window_width) == (1, 3)
         assert trace.forced.tolist()[:5] == [False, True, True, True, False]
         assert trace.ids[1:4].tolist() == ids[1:4].tolist()
+
+        # the steering rule is chosen over Zenoh too, and the trace says which one decoded
+        client.put(keys.policy_control, codec.encode(SteeringControl.now(
+            "test", 3, enabled=True, window_start=0, window_width=3, rule=SteeringRule(kind="soft", beta=1e9))))
+        time.sleep(0.2)
+        chunk, trace = infer(8)
+        assert trace.rule == SteeringRule(kind="soft", beta=1e9) and chunk.steered and not trace.forced.any()
+        assert trace.ids[:3].tolist() == ids[:3].tolist()  # beta -> inf: the steering tokens, chosen not forced
+        client.put(keys.policy_control, codec.encode(SteeringControl.now(
+            "test", 4, enabled=True, window_start=0, window_width=4, rule=SteeringRule(kind="adaptive"))))
+        time.sleep(0.2)
+        chunk, trace = infer(9)
+        assert trace.rule.kind == "adaptive" and (trace.window_start, trace.window_width) == (0, 4)
 
         # a malformed query is rejected with an error reply, and the service keeps serving
         replies = list(client.get(keys.policy_infer, payload=b"\x93garbage", timeout=10))

@@ -267,6 +267,52 @@ class PolicySpec(Message):
         return self
 
 
+class SteeringRule(BaseModel):
+    """How the policy injects steering tokens into the window [b, b+w) (docs/policy.md, "Steering rules").
+
+    - `fixed`: the paper's Token Steering: every window position is forced to z~_i.
+    - `soft`: window position i is decoded from p(z) * q(z | z~_i)^beta, q a Gaussian kernel (width
+      `sigma`, quantised DCT units) on the coefficients a token writes; beta -> inf is `fixed`,
+      beta = 0 the free policy.
+    - `adaptive`: the policy proposes each window position (w is at most w_max); its token is kept
+      where it writes as many coefficients as z~_i with the same signs, else z~_i is forced; with
+      `tau`, the window closes at the first kept token the policy is that sure of (entropy < tau).
+
+    Fields that do not apply to `kind` are ignored. Text form: `soft:beta=4,sigma=4` (`parse`, `text`).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    kind: Literal["fixed", "soft", "adaptive"] = "fixed"
+    beta: Annotated[float, Field(ge=0.0, le=1e9)] = 4.0
+    """soft: weight of the steering kernel (0: the free policy; large: the steering token)."""
+    sigma: Annotated[float, Field(gt=0.0, le=1e4)] = 4.0
+    """soft: how far (quantised DCT units, 1/scale of a normalised coefficient) a coefficient may be from the
+    steering token's and still count as near; each coefficient one token writes and the other does not costs
+    one sigma."""
+    tau: Annotated[float, Field(ge=0.0, le=100.0)] | None = None
+    """adaptive: close the window at the first kept token whose entropy (nats, action range) is below tau;
+    None: review every window position."""
+
+    @classmethod
+    def parse(cls, text: str) -> Self:
+        """`fixed`, `soft:beta=4,sigma=3`, `adaptive:tau=0.5` -> a SteeringRule (ValueError if malformed)."""
+        kind, _, rest = text.strip().partition(":")
+        params: dict[str, object] = {"kind": kind}
+        for item in filter(None, (p.strip() for p in rest.split(","))):
+            key, eq, value = item.partition("=")
+            if not eq or key not in ("beta", "sigma", "tau"):
+                raise ValueError(f"steering rule {text!r}: expected kind[:beta=..,sigma=..,tau=..], got {item!r}")
+            params[key] = None if value == "none" else float(value)
+        return cls(**params)
+
+    def text(self) -> str:
+        """The short form `parse` reads (only the fields that apply to `kind`)."""
+        fields = {"fixed": (), "soft": ("beta", "sigma"), "adaptive": ("tau",)}[self.kind]
+        params = ",".join(f"{k}={getattr(self, k):g}" for k in fields if getattr(self, k) is not None)
+        return f"{self.kind}:{params}" if params else self.kind
+
+
 class DecodeTrace(Message):
     """One decode, token by token: what was generated, what was forced, how sure the model was."""
 
@@ -282,6 +328,9 @@ class DecodeTrace(Message):
     """Probability mass removed by the grammar constraint at each step."""
     window_start: Annotated[int, Field(ge=0, le=MAX_TOKENS)] = 0
     window_width: Annotated[int, Field(ge=0, le=MAX_TOKENS)] = 0
+    """Positions the steering rule acted on (`forced` says which it forced)."""
+    rule: SteeringRule | None = None
+    """The steering rule of this decode; None when it was not steered."""
     valid: bool
     reason: Text | None = None
     spec_version: Name
@@ -306,6 +355,8 @@ class SteeringControl(Message):
     enabled: bool = True
     window_start: Annotated[int, Field(ge=0, le=MAX_TOKENS)] = 0
     window_width: Annotated[int, Field(ge=0, le=MAX_TOKENS)] = 2
+    """w: the window's width (`adaptive`: its most positions, w_max)."""
+    rule: SteeringRule = SteeringRule()
 
 
 GeomKind = Literal["box", "sphere", "cylinder", "capsule", "ellipsoid"]

@@ -29,6 +29,7 @@ from .messages import (
     SimTime,
     SteeringRelease,
     SteeringControl,
+    SteeringRule,
     SteeringTokens,
     UserGoal,
 )
@@ -92,9 +93,10 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
         DecodeTrace(
             **head(11), episode_id="ep-1", step=3, ids=np.array([5, 6, 7], dtype=np.int64), forced=np.array([True, True, False]),
             entropy_action=np.array([0.0, 0.0, 1.2]), entropy_full=np.array([0.0, 0.0, 1.5]), masked_mass=np.array([0.0, 0.0, 0.01]),
-            window_start=0, window_width=2, valid=True, spec_version="spec-1", prefill_ms=10.0, per_token_ms=1.0, total_ms=20.0,
+            window_start=0, window_width=2, rule=SteeringRule(kind="soft", beta=2.0), valid=True, spec_version="spec-1",
+            prefill_ms=10.0, per_token_ms=1.0, total_ms=20.0,
         ),
-        SteeringControl(**head(12), enabled=True, window_start=1, window_width=4),
+        SteeringControl(**head(12), enabled=True, window_start=1, window_width=4, rule=SteeringRule(kind="adaptive", tau=0.5)),
         EpisodeCommand(**head(13), action="start", task="block_bowl", seed=7, instruction="pick up the block and place it in the bowl"),
         EpisodeEvent(**head(14), episode_id="ep-1", kind="success", task="block_bowl", seed=7, step=120, detail={"picked": "left", "path_efficiency": 0.71}),
         SteeringRelease(**head(16), episode_id="ep-1", reason="released"),

@@ -133,3 +133,24 @@ def test_only_each_episodes_first_chunks_are_sampled(engine):
         svc.on_infer(make_obs(1, episode_id=episode))
         ids.append(svc._traces[-1][1].fast_ids.tolist())
     assert ids[0] != greedy and ids[1] == ids[2] == greedy and ids[3] != greedy
+
+
+def test_the_steering_rule_is_chosen_per_request_and_recorded_in_the_trace(engine, fast_tok):
+    from tokensteer_proto.messages import SteeringRule
+
+    svc = PolicyService(settings(steering_rule=SteeringRule(kind="soft", beta=2.0)), engine)
+    svc.on_steering(tokens(fast_tok))
+    obs = make_obs(0, episode_id="ep")
+    chunk = svc.on_infer(obs)
+    r = svc._traces[-1][1]
+    assert chunk.valid and chunk.steered and r.rule == SteeringRule(kind="soft", beta=2.0) and not r.forced.any()
+    svc.on_control(SteeringControl.now("t", 1, window_width=4, rule=SteeringRule(kind="adaptive")))
+    chunk = svc.on_infer(obs)
+    r = svc._traces[-1][1]
+    assert chunk.valid and r.rule.kind == "adaptive" and r.window_width == 4 and r.forced[4:].sum() == 0
+    svc.on_control(SteeringControl.now("t", 2, window_width=3))  # the default rule: the paper's fixed window
+    svc.on_infer(obs)
+    r = svc._traces[-1][1]
+    assert r.rule.kind == "fixed" and r.forced[:3].all()
+    trace = svc._trace(*svc._traces[-1])
+    assert trace.rule.kind == "fixed" and trace.forced[:3].all() and trace.window_width == 3

@@ -31,7 +31,8 @@ def timing(model: Pi0FastModel, grammar: FastGrammar, observations: Sequence[Any
     """Median over observations of the chunk decode time (best of `repeats`, to shed noise from a
     shared machine) of TS per w and of LeRobot for the same token count, and of their ratios."""
     dev = model.device
-    rows: dict[int, dict[str, list[float]]] = {w: {"ts": [], "lerobot": [], "tokens": [], "passes": []} for w in widths}
+    rows: dict[int, dict[str, list[float]]] = {w: {"ts": [], "lerobot": [], "tokens": [], "passes": [], "deferred": []}
+                                               for w in widths}
     prepared = [model.prepare(o) for o in observations]
     # warm up both paths
     decode(model, prepared[0], steering(0), b=0, w=max(widths), constraint=grammar, max_len=max_len)
@@ -55,7 +56,8 @@ def timing(model: Pi0FastModel, grammar: FastGrammar, observations: Sequence[Any
             rows[w]["ts"].append(best_ts * 1e3)
             rows[w]["lerobot"].append(best_lr * 1e3)
             rows[w]["tokens"].append(float(n))
-            rows[w]["passes"].append(float(r.forward_passes))
+            rows[w]["passes"].append(float(r.forward_passes + r.deferred_passes))
+            rows[w]["deferred"].append(float(r.deferred_passes))
     out = {}
     for w, d in rows.items():
         ratio = [a / b for a, b in zip(d["ts"], d["lerobot"])]
@@ -65,6 +67,7 @@ def timing(model: Pi0FastModel, grammar: FastGrammar, observations: Sequence[Any
             "ratio_median": statistics.median(ratio),
             "tokens_median": statistics.median(d["tokens"]),
             "forward_passes_median": statistics.median(d["passes"]),
+            "deferred_passes_median": statistics.median(d["deferred"]),
             "runs": len(ratio),
         }
     return out
@@ -99,11 +102,11 @@ def malformed_rate(model: Pi0FastModel, codec: ActionCodec, grammar: FastGrammar
 
 
 def format_table(t: dict) -> str:
-    lines = ["| w | TS ms (median) | LeRobot ms, same tokens (median) | TS / LeRobot | tokens | TS forward passes |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| w | TS ms (median) | LeRobot ms, same tokens (median) | TS / LeRobot | tokens | TS forward passes "
+             "(of which after the chunk) |", "|---|---|---|---|---|---|"]
     for k, v in t.items():
         lines.append(f"| {k[2:]} | {v['ts_ms_median']:.1f} | {v['lerobot_ms_median']:.1f} | {v['ratio_median']:.3f} | "
-                     f"{v['tokens_median']:.0f} | {v['forward_passes_median']:.0f} |")
+                     f"{v['tokens_median']:.0f} | {v['forward_passes_median']:.0f} ({v['deferred_passes_median']:.0f}) |")
     return "\n".join(lines)
 
 

@@ -14,13 +14,14 @@ import numpy as np
 from tokensteer_proto import fast as fastlib
 from tokensteer_proto.cache import cached_build
 from tokensteer_proto.errors import SpecMismatchError, TokenizationError
-from tokensteer_proto.messages import NormStats
+from tokensteer_proto.messages import NormStats, SteeringRule
 from tokensteer_proto.normalize import Normalizer
 
 from .codec import ActionCodec, Decoded
 from .decoder import DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
+from .steering import TokenCoefficients
 from .settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS, PolicySettings
 from .tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR, build_tiny_checkpoint, read_arch
 
@@ -99,6 +100,8 @@ class PolicyEngine:
         if execute_steps is not None and not 1 <= execute_steps <= codec.horizon:
             raise SpecMismatchError(f"execute_steps {execute_steps} must be within 1..{codec.horizon} (the horizon)")
         self.grammar = codec.grammar()
+        self.coefficients = TokenCoefficients(codec.token_bytes, codec.min_token)
+        """What each FAST token writes, for the steering rules that compare coefficients."""
         self.normalization = normalization
         self.stats = stats
         self.tokenizer_files = tokenizer_files
@@ -120,12 +123,12 @@ class PolicyEngine:
         return self.codec.action_dim
 
     def infer(self, observation: Any, steering_ids: Sequence[int] = (), b: int = 0, w: int = 0,
-              chunk_index: int = 0) -> Inference:
-        """One decode (the episode's `chunk_index`-th); the chunk is un-normalised only when it
-        decodes strictly to H x D."""
+              chunk_index: int = 0, rule: SteeringRule | None = None) -> Inference:
+        """One decode (the episode's `chunk_index`-th), steered by `rule` (default: the fixed window);
+        the chunk is un-normalised only when it decodes strictly to H x D."""
         r = decode(self.model, observation, steering_ids, b=b, w=w, sampling=self.sampling.for_chunk(chunk_index),
                    max_len=self.max_len, constraint=self.grammar if self.constrained else None,
-                   force_prefix=self.constrained or None)
+                   force_prefix=self.constrained or None, rule=rule, coefficients=self.coefficients)
         ok, reason = r.well_formed
         chunk = self.codec.decode(r.action_fast_ids) if ok else Decoded(False, reason)
         return Inference(r, chunk)

@@ -13,6 +13,7 @@ Tokens that add no bytes (special tokens) are never allowed.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
 
@@ -82,6 +83,7 @@ class FastGrammar:
         if not self.reach[0, 0]:
             raise ValueError(f"no token sequence decodes to exactly {n_coeff} coefficients")
         self._window = lru_cache(maxsize=256)(self._window_uncached)
+        self._mask = lru_cache(maxsize=4096)(self._mask_uncached)
 
     @classmethod
     def from_counts(cls, counts: np.ndarray, n_coeff: int) -> FastGrammar:
@@ -154,14 +156,40 @@ class FastGrammar:
         forced_ahead: the forced steering tokens still to come (after `free_before_window` more
             free tokens following this one). steps_left: tokens that may follow this one
             (forced ones and the end marker included)."""
+        m = self.mask(state, tuple(int(t) for t in forced_ahead), int(free_before_window), steps_left)
+        return m.ok, m.end_ok
+
+    def mask(self, state: State, forced_ahead: tuple[int, ...] = (), free_before_window: int = 0,
+             steps_left: int | None = None) -> Mask:
+        """`allowed` as a Mask (with the allowed ids listed). Masks are cached per (state, forced_ahead,
+        free_before_window): a chunk's states recur from chunk to chunk, so a decode mostly looks them up."""
+        base, need, need_max = self._mask(state, forced_ahead, free_before_window)
+        if steps_left is None or forced_ahead or steps_left >= need_max:
+            return base
+        ok = base.ok & (need <= steps_left)  # near max_len: too few steps left for some tokens
+        return Mask(ok, np.flatnonzero(ok), base.end_ok)
+
+    def _mask_uncached(self, state: State, forced: tuple[int, ...], k: int) -> tuple[Mask, np.ndarray, int]:
+        """The mask without the steps_left bound, the fewest steps each token needs after it, and their max."""
         c, p = state
-        forced = tuple(int(t) for t in forced_ahead)
         end_ok = (c, p) == (self.n_coeff, 0) and not forced
-        target = self._window(forced, int(free_before_window)) if forced else self.reach
+        target = self._window(forced, k) if forced else self.reach
         c2 = c + self.delta[p]
         fits = self.valid[p] & (c2 <= self.n_coeff)
         idx = np.minimum(c2, self.n_coeff)
         ok = fits & target[idx, self.pout[p]]
-        if steps_left is not None and not forced:
-            ok &= self.min_tokens[idx, self.pout[p]] + 1 <= steps_left
-        return ok, end_ok
+        need = self.min_tokens[idx, self.pout[p]] + 1
+        ids = np.flatnonzero(ok)
+        for a in (ok, need, ids):
+            a.flags.writeable = False  # shared through the cache
+        return Mask(ok, ids, end_ok), need, int(need[ids].max()) if ids.size else 0
+
+
+@dataclass(frozen=True)
+class Mask:
+    """Which FAST ids may come next (`ok`, and the same as a sorted id list `ids`), and whether the
+    end marker may come now."""
+
+    ok: np.ndarray
+    ids: np.ndarray
+    end_ok: bool

@@ -8,7 +8,7 @@
   current spec_version, for this episode (or for no particular episode), of the spec's shape and
   with ids in the FAST range, and not withdrawn by a later SteeringRelease (`keys.steering_release`);
   otherwise the decode is unsteered.
-- `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w.
+- `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w and the steering rule.
 - `keys.policy_trace` (pub): a DecodeTrace of every decode, published on the next tick (<= 0.1 s)
   so that computing its statistics never delays the chunk.
 """
@@ -38,6 +38,7 @@ class PolicyService(Service):
         self.enabled = settings.steering_enabled
         self.b = settings.window_start
         self.w = settings.window_width
+        self.rule = settings.steering_rule
         self._steering: SteeringTokens | None = None
         self._released_at = 0.0
         self._traces: list[tuple[Observation, object, object, str]] = []
@@ -110,8 +111,9 @@ class PolicyService(Service):
         return self._spec
 
     def on_control(self, msg: SteeringControl) -> None:
-        self.enabled, self.b, self.w = msg.enabled, msg.window_start, msg.window_width
-        self.log.info("steering control", extra={"enabled": self.enabled, "b": self.b, "w": self.w})
+        self.enabled, self.b, self.w, self.rule = msg.enabled, msg.window_start, msg.window_width, msg.rule
+        self.log.info("steering control", extra={"enabled": self.enabled, "b": self.b, "w": self.w,
+                                                 "rule": self.rule.text()})
 
     def on_steering(self, msg: SteeringTokens) -> None:
         if msg.stamp <= self._released_at:
@@ -158,7 +160,7 @@ class PolicyService(Service):
         n = n if obs.episode_id == episode else 0
         self._episode_chunks = (obs.episode_id, n + 1)
         try:
-            inf = self.engine.infer(obs, ids, b, w, chunk_index=n)
+            inf = self.engine.infer(obs, ids, b, w, chunk_index=n, rule=self.rule)
         except Exception as exc:  # a decode failure is an invalid chunk, never a crash
             self.count("decode_errors")
             self.log.exception("decode failed")
@@ -191,7 +193,7 @@ class PolicyService(Service):
             DecodeTrace, episode_id=obs.episode_id, step=obs.step, ids=r.fast_ids[:n], forced=r.forced[:n],
             entropy_action=np.nan_to_num(r.entropy_action[:n]), entropy_full=np.nan_to_num(r.entropy_full[:n]),
             masked_mass=r.masked_mass[:n] if r.allowed else None, window_start=r.window_start,
-            window_width=r.window_width, valid=c.valid, reason=c.reason, spec_version=version,
+            window_width=r.window_width, rule=r.rule, valid=c.valid, reason=c.reason, spec_version=version,
             prefill_ms=r.prefill_ms, per_token_ms=r.per_token_ms, total_ms=r.total_ms,
         )
 

@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from tokensteer_proto.messages import MAX_HORIZON, MAX_TOKENS
+from tokensteer_proto.messages import MAX_HORIZON, MAX_TOKENS, SteeringRule
 from tokensteer_proto.settings import ServiceSettings
 
 
@@ -70,6 +70,9 @@ class PolicySettings(ServiceSettings):
     steering_enabled: bool = True
     window_start: int = Field(default=0, ge=0, le=MAX_TOKENS)
     window_width: int = Field(default=2, ge=0, le=MAX_TOKENS)
+    steering_rule: SteeringRule = SteeringRule()
+    """How steering tokens enter the window (`fixed`, `soft`, `adaptive`; docs/policy.md), until a
+    SteeringControl says otherwise; e.g. TOKENSTEER_STEERING_RULE='{"kind": "soft", "beta": 4}'."""
     spec_version: str | None = None
     """Spec version announced to other services (default: derived from the model and tokenizer)."""
     state_clip: bool | None = None
