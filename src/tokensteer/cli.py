@@ -262,6 +262,7 @@ def eval_(
     sample_chunks: Annotated[Optional[int], typer.Option(help="With --sample: sample only the episode's first N chunks.")] = None,
     w: Annotated[int, typer.Option(help="Steering window width (tokens).")] = 2,
     b: Annotated[int, typer.Option(help="Steering window start (tokens).")] = 0,
+    rule: Annotated[str, typer.Option(help="Steering rule: fixed, soft[:beta=4,sigma=4], adaptive[:tau=0.5] (docs/policy.md).")] = "fixed",
     magnitude: Annotated[float, typer.Option(help="Steering speed (m/s).")] = 1.0,
     steer_s: Annotated[float, typer.Option(help="Seconds of steering at the episode start.")] = 1.0,
     workers: Annotated[int, typer.Option(help="Parallel processes.")] = 1,
@@ -276,7 +277,7 @@ def eval_(
                      tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), language_seeds=language_seeds,
                      execute=execute, max_steps=max_steps, grammar=grammar, sampling="sample" if sample else "greedy",
                      temperature=temperature, top_p=top_p, sample_first=sample_first, sample_chunks=sample_chunks,
-                     w=w, b=b, magnitude=magnitude, steer_s=steer_s, workers=workers, out=out)
+                     w=w, b=b, rule=rule, magnitude=magnitude, steer_s=steer_s, workers=workers, out=out)
     typer.echo(json.dumps(evaluate(cfg, report=typer.echo)["results"], indent=2))
 
 

@@ -275,8 +275,9 @@ class SteeringRule(BaseModel):
       `sigma`, quantised DCT units) on the coefficients a token writes; beta -> inf is `fixed`,
       beta = 0 the free policy.
     - `adaptive`: the policy proposes each window position (w is at most w_max); its token is kept
-      where it writes as many coefficients as z~_i with the same signs, else z~_i is forced; with
-      `tau`, the window closes at the first kept token the policy is that sure of (entropy < tau).
+      where it writes as many coefficients as z~_i with the same signs (a coefficient within
+      +-`deadband` counts as zero), else z~_i is forced; with `tau`, the window closes at the first
+      kept token the policy is that sure of (entropy < tau).
 
     Fields that do not apply to `kind` are ignored. Text form: `soft:beta=4,sigma=4` (`parse`, `text`).
     """
@@ -290,6 +291,9 @@ class SteeringRule(BaseModel):
     """soft: how far (quantised DCT units, 1/scale of a normalised coefficient) a coefficient may be from the
     steering token's and still count as near; each coefficient one token writes and the other does not costs
     one sigma."""
+    deadband: Annotated[float, Field(ge=0.0, le=1e4)] = 3.0
+    """adaptive: a coefficient within +-deadband (quantised DCT units) counts as zero (no motion) when signs
+    are compared, so the policy's 1 does not 'agree' with a steering 30, nor a steering -1 disagree with its 0."""
     tau: Annotated[float, Field(ge=0.0, le=100.0)] | None = None
     """adaptive: close the window at the first kept token whose entropy (nats, action range) is below tau;
     None: review every window position."""
@@ -301,14 +305,14 @@ class SteeringRule(BaseModel):
         params: dict[str, object] = {"kind": kind}
         for item in filter(None, (p.strip() for p in rest.split(","))):
             key, eq, value = item.partition("=")
-            if not eq or key not in ("beta", "sigma", "tau"):
-                raise ValueError(f"steering rule {text!r}: expected kind[:beta=..,sigma=..,tau=..], got {item!r}")
+            if not eq or key not in ("beta", "sigma", "deadband", "tau"):
+                raise ValueError(f"steering rule {text!r}: expected kind[:beta=..,sigma=..,deadband=..,tau=..], got {item!r}")
             params[key] = None if value == "none" else float(value)
         return cls(**params)
 
     def text(self) -> str:
         """The short form `parse` reads (only the fields that apply to `kind`)."""
-        fields = {"fixed": (), "soft": ("beta", "sigma"), "adaptive": ("tau",)}[self.kind]
+        fields = {"fixed": (), "soft": ("beta", "sigma"), "adaptive": ("deadband", "tau")}[self.kind]
         params = ",".join(f"{k}={getattr(self, k):g}" for k in fields if getattr(self, k) is not None)
         return f"{self.kind}:{params}" if params else self.kind
 

@@ -44,6 +44,9 @@ def test_token_coefficients_read_the_tokens():
     assert COEFF.agree(SINGLE.index(0), SINGLE.index(0)) and not COEFF.agree(SINGLE.index(1), SINGLE.index(0))
     assert not COEFF.agree(35, SINGLE.index(8))  # (8, 1): two coefficients where the steering token writes one
     assert COEFF.agree(36, 39) and not COEFF.agree(34, 39)  # (-8, -1) and (-2, -2) agree; (-5, 2) does not
+    # a dead band: small coefficients count as zero, so 1 does not agree with 8, and -1 agrees with 0
+    assert not COEFF.agree(SINGLE.index(1), SINGLE.index(8), deadband=2) and COEFF.agree(SINGLE.index(1), SINGLE.index(8))
+    assert COEFF.agree(SINGLE.index(-1), SINGLE.index(0), deadband=2) and not COEFF.agree(SINGLE.index(-1), SINGLE.index(0))
     k = COEFF.log_kernel(SINGLE.index(8), sigma=2.0)
     assert k[SINGLE.index(8)] == 0.0 and k.argmax() == SINGLE.index(8)
     assert k[SINGLE.index(5)] == pytest.approx(-9 / 8)  # d^2 = 3^2
@@ -110,16 +113,17 @@ def agreeing_bias(sign: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_adaptive_forces_exactly_where_the_policy_contradicts_the_steering_token(seed):
+@pytest.mark.parametrize("deadband", [0.0, 2.5])
+def test_adaptive_forces_exactly_where_the_policy_contradicts_the_steering_token(seed, deadband):
     model = lambda: HashModel(VOCAB, end_bias=-20.0, scale=3.0 + seed)  # noqa: E731
-    r = run(SteeringRule(kind="adaptive"), b=0, w=6, constraint=GRAMMAR, model=model())
+    r = run(SteeringRule(kind="adaptive", deadband=deadband), b=0, w=6, constraint=GRAMMAR, model=model())
     assert r.rule.kind == "adaptive" and r.window_width == 6
     for i in range(6):
         # the policy's own choice given what came before (a greedy decode with positions < i as decoded)
         before = decode(model(), "obs", r.action_fast_ids[:i], b=0, w=i, force_prefix=True, max_len=30,
                         constraint=GRAMMAR, keep_logits=True)
         proposal = before.fast_ids[i] if i < len(before.fast_ids) else None
-        agrees = COEFF.agree(int(proposal), STEER[i])
+        agrees = COEFF.agree(int(proposal), STEER[i], deadband)
         assert r.forced[i] == (not agrees)
         assert r.fast_ids[i] == (proposal if agrees else STEER[i])
     assert not r.forced[6:].any()
@@ -128,13 +132,13 @@ def test_adaptive_forces_exactly_where_the_policy_contradicts_the_steering_token
 def test_adaptive_is_token_steering_when_the_policy_always_disagrees_and_free_when_it_agrees():
     against = HashModel(VOCAB, end_bias=-20.0, fast_bias=agreeing_bias(-1))
     # STEER starts 8, -5, 3: a policy that wants negative coefficients disagrees at 0 and 2, agrees at 1
-    r = run(SteeringRule(kind="adaptive"), b=0, w=3, constraint=GRAMMAR, model=against)
+    r = run(SteeringRule(kind="adaptive", deadband=0), b=0, w=3, constraint=GRAMMAR, model=against)
     assert r.forced[:3].tolist() == [True, False, True]
     negative = lambda: HashModel(VOCAB, end_bias=-20.0, fast_bias=agreeing_bias(-1))  # noqa: E731
-    fixed_like = run(SteeringRule(kind="adaptive"), b=0, w=1, constraint=GRAMMAR, model=negative())
+    fixed_like = run(SteeringRule(kind="adaptive", deadband=0), b=0, w=1, constraint=GRAMMAR, model=negative())
     fixed = run(None, b=0, w=1, constraint=GRAMMAR, model=negative())
     assert fixed_like.text_ids == fixed.text_ids and fixed_like.forced.tolist() == fixed.forced.tolist()
-    agree = run(SteeringRule(kind="adaptive"), b=0, w=1, constraint=GRAMMAR,
+    agree = run(SteeringRule(kind="adaptive", deadband=0), b=0, w=1, constraint=GRAMMAR,
                 model=HashModel(VOCAB, end_bias=-20.0, fast_bias=agreeing_bias(1)))
     free = run(None, w=0, constraint=GRAMMAR, model=HashModel(VOCAB, end_bias=-20.0, fast_bias=agreeing_bias(1)))
     assert agree.text_ids == free.text_ids and not agree.forced.any()
@@ -142,11 +146,11 @@ def test_adaptive_is_token_steering_when_the_policy_always_disagrees_and_free_wh
 
 def test_adaptive_with_tau_closes_the_window_once_the_policy_agrees_and_is_sure():
     model = lambda: HashModel(VOCAB, end_bias=-20.0, fast_bias=agreeing_bias(-1))  # noqa: E731
-    open_ = run(SteeringRule(kind="adaptive"), b=0, w=3, constraint=GRAMMAR, model=model())
-    closed = run(SteeringRule(kind="adaptive", tau=100.0), b=0, w=3, constraint=GRAMMAR, model=model())
+    open_ = run(SteeringRule(kind="adaptive", deadband=0), b=0, w=3, constraint=GRAMMAR, model=model())
+    closed = run(SteeringRule(kind="adaptive", deadband=0, tau=100.0), b=0, w=3, constraint=GRAMMAR, model=model())
     assert open_.forced[:3].tolist() == [True, False, True]
     assert closed.forced[:3].tolist() == [True, False, False] and closed.window_width == 2
-    never = run(SteeringRule(kind="adaptive", tau=0.0), b=0, w=3, constraint=GRAMMAR, model=model())
+    never = run(SteeringRule(kind="adaptive", deadband=0, tau=0.0), b=0, w=3, constraint=GRAMMAR, model=model())
     assert never.text_ids == open_.text_ids and never.window_width == 3
 
 
@@ -163,7 +167,7 @@ def test_rules_are_registered_once_and_need_what_they_compare():
 
 
 def test_steering_rule_text_round_trips():
-    for text in ("fixed", "soft:beta=4,sigma=3", "adaptive", "adaptive:tau=0.5"):
+    for text in ("fixed", "soft:beta=4,sigma=3", "adaptive:deadband=3", "adaptive:deadband=0,tau=0.5"):
         assert SteeringRule.parse(text).text() == text
     assert SteeringRule.parse("soft") == SteeringRule(kind="soft")
     for bad in ("soft:beta", "soft:gamma=1", "wobbly", "soft:beta=-1"):

@@ -52,6 +52,8 @@ class EvalConfig:
     """With sampling "sample": sample only the episode's first this-many chunks, greedy after."""
     w: int = 2
     b: int = 0
+    rule: str = "fixed"
+    """Steering rule, in SteeringRule's text form: `fixed`, `soft:beta=4,sigma=4`, `adaptive[:tau=0.5]` (docs/policy.md)."""
     magnitude: float = 1.0
     steer_s: float = 1.0
     image_size: int = 64
@@ -64,6 +66,9 @@ class EvalConfig:
             raise ValueError("execute must be within 1..10 (the horizon)")
         if self.sampling not in ("greedy", "sample"):
             raise ValueError("sampling must be greedy or sample")
+        from tokensteer_proto.messages import SteeringRule
+
+        SteeringRule.parse(self.rule)  # a malformed rule fails here, not in the first steered episode
 
 
 @dataclass
@@ -79,7 +84,8 @@ class Runner:
         from tokensteer_policy.codec import ActionCodec
         from tokensteer_policy.lerobot_backend import Pi0FastModel, load_policy
         from tokensteer_proto.fast import FastTokenizer
-        from tokensteer_proto.messages import NormStats
+        from tokensteer_policy.steering import TokenCoefficients
+        from tokensteer_proto.messages import NormStats, SteeringRule
         from tokensteer_proto.normalize import Normalizer
 
         torch.set_num_threads(1)
@@ -91,6 +97,8 @@ class Runner:
         norm = Normalizer("quantile", NormStats(q01=np.array(ac["q01"]), q99=np.array(ac["q99"])), 8)
         self.codec = ActionCodec(self.policy.action_tokenizer, 10, 8, norm)
         self.grammar = self.codec.grammar() if self.cfg.grammar else None
+        self.rule = SteeringRule.parse(self.cfg.rule)
+        self.coefficients = TokenCoefficients(self.codec.token_bytes, self.codec.min_token)
         self.steer_spec = SteeringSpec("embedded", 10, 8, CONTROL_HZ, norm, FastTokenizer.load(root / "fast_tokenizer"))
 
     def env(self, task: str):
@@ -127,10 +135,12 @@ class Runner:
                              chunks=cfg.sample_chunks) if cfg.sampling == "sample" else GREEDY)
         targets = _targets(env)
         rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in targets}
+        start_xy = {n: env.physics.data.body(n).xpos[:2].copy() for n in targets}
         if prelude is not None:
             frame = prelude(env)
         reached = False
         decode_ms, n_tokens, invalid, clipped, steered_tokens, chunks = [], [], Counter(), 0, 0, 0
+        steered_chunks = 0
         t0 = time.perf_counter()
         step = 0
         success = False
@@ -140,8 +150,9 @@ class Runner:
             ids = self.steering_ids(steer, env) if steering else []
             r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
                        w=cfg.w if steering else 0, sampling=sampling.for_chunk(chunks), max_len=120,
-                       constraint=self.grammar)
+                       constraint=self.grammar, rule=self.rule, coefficients=self.coefficients)
             chunks += 1
+            steered_chunks += steering
             decode_ms.append(r.total_ms)
             ok, why = r.well_formed
             dec = self.codec.decode(r.action_fast_ids) if ok else None
@@ -180,7 +191,8 @@ class Runner:
         return {"task": task, "seed": seed, "instruction": env.instruction, "steer": steer, "success": success,
                 "mode": mode, "progress": env.progress(), "steps": step, "picked": picked, "picked_direction": _direction_of(env, picked),
                 "target": info.get("target"), "pick_path_efficiency": info.get("pick_path_efficiency"), "chunks": chunks, "invalid": dict(invalid), "clipped_actions": clipped,
-                "decode_ms": decode_ms, "tokens": n_tokens, "steered_tokens": steered_tokens, "wall_s": wall}
+                "decode_ms": decode_ms, "tokens": n_tokens, "steered_tokens": steered_tokens, "steered_chunks": steered_chunks,
+                "overshoot": _overshoot(env, steer, start_xy), "wall_s": wall}
 
 
 def _targets(env) -> list[str]:
@@ -192,6 +204,20 @@ def _targets(env) -> list[str]:
 def _near(env, targets: list[str]) -> bool:
     tool = env.physics.tool_pos
     return any(np.linalg.norm(env.physics.data.body(n).xpos[:2] - tool[:2]) < 0.03 and tool[2] < 0.08 for n in targets)
+
+
+def _overshoot(env, steer: str | None, start_xy: dict[str, np.ndarray]) -> float | None:
+    """How far (m) the tool went past the steered block along the steering direction, before a block
+    was lifted (the whole episode if none was); None unsteered."""
+    block = getattr(env.task, "block_in", {}).get(steer)
+    if block is None or block not in start_xy:
+        return None
+    from tokensteer_proto.messages import DIRECTION_VECTORS
+
+    u = np.asarray(DIRECTION_VECTORS[steer][:2])
+    pick = getattr(env.task, "pick_step", None)
+    path = np.asarray(env.task.ee_path[: None if pick is None else pick + 1])[:, :2]
+    return float(max(0.0, np.max((path - start_xy[block]) @ u)))
 
 
 def _direction_of(env, block: str | None) -> str | None:
@@ -248,6 +274,10 @@ def summarise(rows: list[dict]) -> dict:
             g["SIR"] = sum(r["picked_direction"] == d for r in rs) / len(rs)
             g["steered_success"] = sum(r["success"] and r["picked_direction"] == d for r in rs) / len(rs)
             g["steered_token_fraction"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(sum(r["tokens"]) for r in rs))
+            g["forced_per_steered_chunk"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(r.get("steered_chunks", 0) for r in rs))
+            shoot = [r["overshoot"] for r in rs if r.get("overshoot") is not None]
+            if shoot:
+                g["overshoot_m"] = float(np.mean(shoot))
         efficiencies = [r["pick_path_efficiency"] for r in rs if r["success"] and r.get("pick_path_efficiency")]
         if efficiencies:
             g["MPE"] = float(np.mean(efficiencies))  # the paper's Table 1: mean over successful trials

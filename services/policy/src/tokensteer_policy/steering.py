@@ -7,7 +7,7 @@ Each is a `Rule` of the decode chain (`rules.py`), chosen per request by a `Stee
 |---|---|---|
 | `fixed` (the paper's TS) | forced to z~_i (a Dirac point mass) | the policy |
 | `soft` | p(z) * q(z given z~_i)^beta over FAST tokens (beta -> inf: fixed; 0: the policy) | the policy |
-| `adaptive` | the policy's token, unless it contradicts z~_i (other coefficient count or signs): then z~_i | the policy |
+| `adaptive` | the policy's token, unless it contradicts z~_i (other coefficient count, or signs outside a dead band): then z~_i | the policy |
 
 The window is truncated to the steering tokens there are. Every rule plans the grammar as if its
 whole window were forced, so a free token before it leaves room for it (`plan`).
@@ -46,7 +46,6 @@ class TokenCoefficients:
         self.codes = np.zeros((len(codes), width), dtype=np.float64)
         for t, c in enumerate(codes):
             self.codes[t, : len(c)] = c
-        self.signs = np.sign(self.codes).astype(np.int8)
         self._kernel = lru_cache(maxsize=1024)(self._kernel_uncached)
 
     @property
@@ -57,12 +56,14 @@ class TokenCoefficients:
         """The coefficients FAST id `token` writes."""
         return self.codes[token, : self.lengths[token]]
 
-    def agree(self, token: int, steer: int) -> bool:
-        """`token` writes as many coefficients as `steer`, each of the same sign (zero only with zero)."""
+    def agree(self, token: int, steer: int, deadband: float = 0.0) -> bool:
+        """`token` writes as many coefficients as `steer`, each of the same sign, a coefficient within
+        +-deadband counting as zero (so zero agrees only with zero)."""
         n = int(self.lengths[steer])
         if n == 0 or not 0 <= token < self.size or int(self.lengths[token]) != n:
             return token == steer
-        return bool(np.array_equal(self.signs[token, :n], self.signs[steer, :n]))
+        sign = lambda c: np.where(np.abs(c) <= deadband, 0, np.sign(c))  # noqa: E731
+        return bool(np.array_equal(sign(self.codes[token, :n]), sign(self.codes[steer, :n])))
 
     def log_kernel(self, steer: int, sigma: float) -> np.ndarray:
         """log q(z | z~ = steer) over FAST ids, up to a constant: -d^2 / (2 sigma^2), with
@@ -141,7 +142,8 @@ class SoftWindow(Window):
 
 class AdaptiveWindow(Window):
     """The policy proposes every window position (grammar, sampler); its token stands where it agrees
-    with z~_i (same coefficient count and signs, `TokenCoefficients.agree`), else z~_i is forced. With
+    with z~_i (same coefficient count and signs outside the dead band, `TokenCoefficients.agree`),
+    else z~_i is forced. With
     `tau`, the window closes at the first agreeing position whose entropy (the policy's own
     distribution over the action range) is below tau: the policy has committed."""
 
@@ -153,7 +155,7 @@ class AdaptiveWindow(Window):
         if cand.token is None or not self.in_window(a):
             return
         steer = self.fast[a]
-        if self.coefficients.agree(self.vocab.to_fast(cand.token), steer):
+        if self.coefficients.agree(self.vocab.to_fast(cand.token), steer, self.config.deadband):
             tau = self.config.tau
             if tau is not None and _entropy(cand.action()) < tau:
                 self.width = a - self.start + 1
