@@ -12,7 +12,7 @@ import time
 from typing import Annotated, ClassVar, Literal, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator, model_validator
 
 from .arrays import Array
 from .robot import CONTROL_HZ
@@ -300,10 +300,11 @@ class SteeringRule(BaseModel):
 
     @classmethod
     def parse(cls, text: str) -> Self:
-        """`fixed`, `soft:beta=4,sigma=3`, `adaptive:tau=0.5` -> a SteeringRule (ValueError if malformed)."""
+        """`fixed`, `soft:beta=4,sigma=3`, `adaptive:tau=0.5` -> a SteeringRule (ValueError if malformed).
+        Parameters are separated by `,` or `;` (the latter fits inside comma-separated lists)."""
         kind, _, rest = text.strip().partition(":")
         params: dict[str, object] = {"kind": kind}
-        for item in filter(None, (p.strip() for p in rest.split(","))):
+        for item in filter(None, (p.strip() for p in rest.replace(";", ",").split(","))):
             key, eq, value = item.partition("=")
             if not eq or key not in ("beta", "sigma", "deadband", "tau"):
                 raise ValueError(f"steering rule {text!r}: expected kind[:beta=..,sigma=..,deadband=..,tau=..], got {item!r}")
@@ -361,6 +362,12 @@ class SteeringControl(Message):
     window_width: Annotated[int, Field(ge=0, le=MAX_TOKENS)] = 2
     """w: the window's width (`adaptive`: its most positions, w_max)."""
     rule: SteeringRule = SteeringRule()
+    """The steering rule (also given in its text form, e.g. `"soft:beta=2;sigma=4"`)."""
+
+    @field_validator("rule", mode="before")
+    @classmethod
+    def _rule_text(cls, value: object) -> object:
+        return SteeringRule.parse(value) if isinstance(value, str) else value
 
 
 GeomKind = Literal["box", "sphere", "cylinder", "capsule", "ellipsoid"]

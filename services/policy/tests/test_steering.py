@@ -170,6 +170,10 @@ def test_steering_rule_text_round_trips():
     for text in ("fixed", "soft:beta=4,sigma=3", "adaptive:deadband=3", "adaptive:deadband=0,tau=0.5"):
         assert SteeringRule.parse(text).text() == text
     assert SteeringRule.parse("soft") == SteeringRule(kind="soft")
+    assert SteeringRule.parse("soft:beta=2;sigma=3") == SteeringRule(kind="soft", beta=2, sigma=3)
+    from tokensteer_proto.messages import SteeringControl
+
+    assert SteeringControl.now("t", 1, rule="adaptive:tau=1").rule == SteeringRule(kind="adaptive", tau=1.0)
     for bad in ("soft:beta", "soft:gamma=1", "wobbly", "soft:beta=-1"):
         with pytest.raises(ValueError):
             SteeringRule.parse(bad)
