@@ -106,6 +106,7 @@ class Window(Rule):
         self.fast = [int(t) for t in steering_ids]
         width = max(0, min(w, len(self.fast) - b)) if w > 0 else 0
         self.start, self.width = (b if width > 0 else 0), width
+        self._planned = tuple(self.fast[self.start : self.start + self.width])
 
     def in_window(self, a: int) -> bool:
         return self.start <= a < self.start + self.width
@@ -114,7 +115,7 @@ class Window(Rule):
         """For the grammar at a free position a: the window's tokens, if it is still ahead, and the free
         tokens before it."""
         if a < self.start and self.width:
-            return tuple(self.fast[self.start : self.start + self.width]), self.start - a - 1
+            return self._planned, self.start - a - 1
         return (), 0
 
     def window(self) -> tuple[int, int]:
