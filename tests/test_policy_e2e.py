@@ -104,12 +104,14 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
         client.put(keys.policy_control, codec.encode(SteeringControl.now(
             "test", 3, enabled=True, window_start=0, window_width=3, rule=SteeringRule(kind="soft", beta=1e9))))
         time.sleep(0.2)
+        steer(ttl=60.0)  # fresh tokens for each rule's decode, however slow the machine
         chunk, trace = infer(8)
         assert trace.rule == SteeringRule(kind="soft", beta=1e9) and chunk.steered and not trace.forced.any()
         assert trace.ids[:3].tolist() == ids[:3].tolist()  # beta -> inf: the steering tokens, chosen not forced
         client.put(keys.policy_control, codec.encode(SteeringControl.now(
             "test", 4, enabled=True, window_start=0, window_width=4, rule=SteeringRule(kind="adaptive"))))
         time.sleep(0.2)
+        steer(ttl=60.0)
         chunk, trace = infer(9)
         assert trace.rule.kind == "adaptive" and (trace.window_start, trace.window_width) == (0, 4)
 

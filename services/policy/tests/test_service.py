@@ -139,7 +139,7 @@ def test_the_steering_rule_is_chosen_per_request_and_recorded_in_the_trace(engin
     from tokensteer_proto.messages import SteeringRule
 
     svc = PolicyService(settings(steering_rule=SteeringRule(kind="soft", beta=2.0)), engine)
-    svc.on_steering(tokens(fast_tok))
+    svc.on_steering(tokens(fast_tok, ttl=600.0))  # fresh through three decodes, however slow the machine
     obs = make_obs(0, episode_id="ep")
     chunk = svc.on_infer(obs)
     r = svc._traces[-1][1]
