@@ -324,3 +324,55 @@ def demo(
                           max_steps=max_steps, execute_steps=execute, out_dir=out, real_time=not fast)
     summary = run_demo(options, report=lambda line: typer.echo(f"[demo] {line}"))
     typer.echo(json.dumps(summary, indent=2))
+
+
+@app.command()
+def experiment(
+    name: Annotated[str, typer.Argument(help="window, start-index, entropy, language, user-study, or all.")],
+    trials: Annotated[Optional[int], typer.Option(help="Trials per cell (default: each experiment's quick count; see the report).")] = None,
+    seed_base: Annotated[Optional[int], typer.Option(help="First seed (default: each experiment's own).")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="Output directory (default runs/experiments/NAME); an existing one is resumed.")] = None,
+    policy: Annotated[Optional[Path], typer.Option(help="Trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/); default: the shipped embedded policy.")] = None,
+    execute: Annotated[Optional[int], typer.Option(help="Actions of each chunk the sim runs before the next query (default: the policy's spec).")] = None,
+    max_steps: Annotated[Optional[int], typer.Option(help="Episode limit in 15 Hz steps (default: each experiment's).")] = None,
+    paper: Annotated[bool, typer.Option(help="The paper's trial counts and time limits instead of the quick defaults.")] = False,
+    real_time: Annotated[bool, typer.Option(help="Step the sim at 15 Hz wall clock (still lockstep on sim time) instead of as fast as possible.")] = False,
+    connect: Annotated[Optional[str], typer.Option(help="Join the router at this endpoint instead of starting services (needs --namespace).")] = None,
+    namespace: Annotated[Optional[str], typer.Option(help="Namespace of the deployment to join.")] = None,
+    condition: Annotated[Optional[list[str]], typer.Option(help="Extra steering row for window / start-index: LABEL:field=value,... (SteeringControl fields). Repeatable.")] = None,
+    sample_first: Annotated[Optional[int], typer.Option(help="Policy samples each chunk's first N action tokens (greedy after), for multi-modal autonomous runs.")] = None,
+    sample_chunks: Annotated[Optional[int], typer.Option(help="With --sample-first: only the episode's first N chunks.")] = None,
+    fresh: Annotated[bool, typer.Option(help="Discard the records in --out and start over.")] = False,
+) -> None:
+    """Run one of the paper's experiments over the real services (sim time, lockstep) and write DIR/report.md."""
+    from .experiments.base import Condition, Params
+    from .experiments.run import names_for, run_experiments
+    from .experiments.runner import DeploymentOptions
+
+    try:
+        names_for(name)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+    sampling = {}
+    if sample_first is not None:
+        sampling = {"sampling": "sample", "sample_first": str(sample_first), "seed": "0"}
+        if sample_chunks is not None:
+            sampling["sample_chunks"] = str(sample_chunks)
+    try:
+        params = Params(trials=trials, seed_base=seed_base, max_steps=max_steps, paper=paper,
+                        conditions=tuple(Condition.parse(c) for c in condition or ()))
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    options = DeploymentOptions(policy=policy, execute=execute, real_time=real_time, sampling=sampling,
+                                connect=[connect] if connect else None, namespace=namespace)
+    from .experiments.runner import TrialError
+    from .experiments.store import SettingMismatch
+
+    try:
+        summary = run_experiments(name, params, options, out or Path("runs/experiments") / name,
+                                  fresh=fresh, report=lambda line: typer.echo(f"[experiment] {line}", err=True))
+    except (LaunchError, TrialError, SettingMismatch, ValueError) as exc:
+        typer.echo(f"[experiment] stopped: {exc} (run the same command again to resume)", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(json.dumps(summary, indent=2))
