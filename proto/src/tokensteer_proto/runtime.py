@@ -8,6 +8,7 @@ so service code needs no locks and a slow handler can never block Zenoh.
 from __future__ import annotations
 
 import collections
+import faulthandler
 import signal
 import threading
 import time
@@ -29,6 +30,11 @@ M = TypeVar("M", bound=Message)
 FIFO_DEPTH = 256
 """Most queued events or queries per key; beyond that the oldest events are dropped and counted,
 and new queries are answered at once with a `BusyError` error."""
+FIFO_BYTES = 32 * 2**20
+"""Most payload bytes queued per key, and for all queries together (with FIFO_DEPTH, what bounds a
+service's memory under a flood of maximum-size messages)."""
+REFUSAL_DEPTH = 16
+"""Most refused queries waiting for their error reply; beyond that they go unanswered (`unanswered`)."""
 MAX_ERROR_TEXT = 1000
 """Longest error reply text (characters)."""
 
@@ -80,29 +86,46 @@ class Inbox(Generic[M]):
         self._clock: Clock = clock or WallClock()
         """What `age()` measures with: arrival on the wall's monotonic clock, or the stamp on sim time."""
         self.model = model
-        depth = FIFO_DEPTH if fifo else 1
-        self._raw: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=depth)
-        self._ready: collections.deque[M] = collections.deque(maxlen=depth)
+        self._depth = FIFO_DEPTH if fifo else 1
+        self._raw: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._raw_bytes = 0
+        self._raw_lock = threading.Lock()
+        self._ready: collections.deque[M] = collections.deque(maxlen=self._depth)
         self._counters = counters
         self._on_reject = on_reject
         self._wake = wake
         self._lock = threading.Lock()
         self._latest: M | None = None
         self._latest_at: float | None = None
-        self.dropped = 0
 
     def push(self, payload: bytes) -> None:
-        """Zenoh callback side: enqueue only."""
-        if len(self._raw) == self._raw.maxlen and self._raw.maxlen != 1:
-            self.dropped += 1
-        self._raw.append((self._clock.monotonic(), payload))
+        """Zenoh callback side: enqueue only, within FIFO_DEPTH payloads and FIFO_BYTES bytes. An
+        oversized payload is rejected here, unqueued; a full FIFO drops its oldest (`dropped`); a
+        latest-wins inbox replaces an unread payload (`superseded`)."""
+        if len(payload) > codec.MAX_MESSAGE_BYTES:
+            self._on_reject(self.key, DecodeError(f"payload of {len(payload)} bytes is over the {codec.MAX_MESSAGE_BYTES}-byte limit"))
+            return
+        with self._raw_lock:
+            while self._raw and (len(self._raw) >= self._depth or self._raw_bytes + len(payload) > FIFO_BYTES):
+                self._raw_bytes -= len(self._raw.popleft()[1])
+                self._counters.add("dropped" if self._depth > 1 else "superseded")
+            self._raw.append((self._clock.monotonic(), payload))
+            self._raw_bytes += len(payload)
         self._wake.set()
+
+    def _pop(self) -> tuple[float, bytes] | None:
+        with self._raw_lock:
+            if not self._raw:
+                return None
+            item = self._raw.popleft()
+            self._raw_bytes -= len(item[1])
+            return item
 
     def decode_pending(self) -> None:
         """Decode what has arrived; malformed payloads are rejected (counted, logged) and skipped."""
         with self._lock:
-            while self._raw:
-                received, payload = self._raw.popleft()
+            while (item := self._pop()) is not None:
+                received, payload = item
                 try:
                     msg = codec.decode(payload, self.model)
                 except DecodeError as exc:
@@ -161,7 +184,11 @@ class Service:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._inboxes: list[tuple[Inbox[Any], Callable[[Any], None] | None]] = []
-        self._queries: collections.deque[tuple[float, zenoh.Query]] = collections.deque()  # bounded in _enqueue_query
+        self._queries: collections.deque[tuple[float, zenoh.Query, int]] = collections.deque()  # bounded in _enqueue_query
+        self._query_bytes = 0
+        self._query_lock = threading.Lock()
+        self._refusals: collections.deque[tuple[zenoh.Query, TokensteerError]] = collections.deque()
+        self._reject_logged: dict[str, float] = {}
         self._servers: dict[str, tuple[type[Message] | None, Callable[..., Message]]] = {}
         self._max_wait: dict[str, float] = {}
         self._declared: list[Any] = []
@@ -281,9 +308,12 @@ class Service:
         self.log.info("started", extra={"listen": self._listen, "namespace": self.keys.namespace})
 
     def run(self) -> int:
-        """Run in the foreground until SIGTERM/SIGINT or `close()`. Returns the exit code."""
+        """Run in the foreground until SIGTERM/SIGINT or `close()`. Returns the exit code.
+        `kill -USR1 <pid>` writes every thread's stack to stderr (the service's log): how to see
+        where a service that stopped beating is stuck."""
         if threading.current_thread() is threading.main_thread():
             on_stop_signals(self.stop)
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
         try:
             self.open()
             self._loop()
@@ -347,17 +377,41 @@ class Service:
         return self.session
 
     def _reject(self, key: str, exc: DecodeError) -> None:
+        """Count a malformed payload; log it, at most once a second per key (a flood must not flood the log)."""
         self.counters.add("rejected")
-        self.log.warning("rejected", extra={"key": key, "reason": str(exc)[:300]})
+        now = time.monotonic()
+        if now - self._reject_logged.get(key, -1.0) >= 1.0:
+            self._reject_logged[key] = now
+            self.log.warning("rejected", extra={"key": key, "reason": str(exc)[:300]})
 
     def _enqueue_query(self, query: zenoh.Query) -> None:
-        if len(self._queries) >= FIFO_DEPTH:  # overloaded: say so now rather than drop a query unanswered
-            self.counters.add("busy")
-            self._reply_error(query, BusyError(f"{self.name} has {FIFO_DEPTH} queries waiting"))
-            query.drop()
-            return
-        self._queries.append((time.monotonic(), query))
+        """Zenoh callback side: queue the query, or queue its refusal (oversized, or too much
+        waiting) for the service thread to answer. Never a reply from here: a reply can block on a
+        congested link, and a blocked receive thread can deadlock the link it is reading."""
+        size = len(query.payload) if query.payload is not None else 0
+        refusal: TokensteerError | None = None
+        with self._query_lock:
+            if size > codec.MAX_MESSAGE_BYTES:
+                refusal = DecodeError(f"payload of {size} bytes is over the {codec.MAX_MESSAGE_BYTES}-byte limit")
+            elif len(self._queries) >= FIFO_DEPTH or self._query_bytes + size > FIFO_BYTES:
+                refusal = BusyError(f"{self.name} has {len(self._queries)} queries ({self._query_bytes} bytes) waiting")
+            if refusal is None:
+                self._queries.append((time.monotonic(), query, size))
+                self._query_bytes += size
+            elif len(self._refusals) < REFUSAL_DEPTH:
+                self._refusals.append((query, refusal))
+            else:  # beyond even that: unanswered, counted (the caller's own deadline ends its wait)
+                self.counters.add("unanswered")
         self._wake.set()
+
+    def _next_query(self) -> tuple[float, zenoh.Query] | None:
+        """The oldest queued query and when it arrived (None when none is waiting)."""
+        with self._query_lock:
+            if not self._queries:
+                return None
+            arrived, query, size = self._queries.popleft()
+            self._query_bytes -= size
+            return arrived, query
 
     def _loop(self) -> None:
         period = 1.0 / self.tick_hz if self.tick_hz > 0 else None
@@ -388,8 +442,16 @@ class Service:
 
     def _dispatch(self) -> None:
         self._apply_clock()  # first: a query or message that arrived after a tick sees its time
-        while self._queries:
-            self._answer(*self._queries.popleft())
+        while self._refusals:
+            query, refusal = self._refusals.popleft()
+            if isinstance(refusal, DecodeError):
+                self._reject(str(query.key_expr), refusal)
+            else:
+                self.counters.add("busy")
+            self._reply_error(query, refusal)
+            query.drop()
+        while (queued := self._next_query()) is not None:
+            self._answer(*queued)
         for inbox, handler in self._inboxes:
             if handler is None:
                 inbox.decode_pending()  # polled by the service: validate and count now, keep for later
@@ -453,7 +515,6 @@ class Service:
 
     def _heartbeat(self) -> None:
         counters = self.counters.snapshot()
-        counters["dropped"] = sum(inbox.dropped for inbox, _ in self._inboxes)
         health = self.message(
             ServiceHealth,
             service=self.name,

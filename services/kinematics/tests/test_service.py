@@ -11,7 +11,7 @@ import zenoh
 
 from tokensteer_proto import codec, robot
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import DirectionIntent, PolicySpec, RobotState, SteeringRelease, SteeringTokens
+from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent, PolicySpec, RobotState, SteeringRelease, SteeringTokens
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.testing import free_port, unique_namespace, wait_alive
 from tokensteer_kinematics.service import KinematicsService, KinematicsSettings
@@ -157,6 +157,22 @@ def test_bad_input_is_counted_and_the_service_lives(peer):
         peer.intent("down")
         assert wait_until(lambda: any(t.direction == "down" for t in peer.drain()))  # "up" may come first
         assert svc.counters.snapshot().get("errors", 0) == 0
+
+
+def test_stale_or_future_intents_never_steer(peer):
+    """A replayed (old) or future-stamped active intent is refused as StaleError; no tokens come of it."""
+    with KinematicsService(peer.settings()) as svc:
+        wait_alive(peer.session, peer.keys.alive("kinematics"), 10)
+        assert wait_until(lambda: svc.spec is not None)
+        peer.state()
+        for stamp in (time.time() - 30.0, time.time() + 3600.0):
+            msg = DirectionIntent(stamp=stamp, seq=1, sender="replay", active=True, source="t", direction="down",
+                                  vector=np.array(DIRECTION_VECTORS["down"]), magnitude=0.5, confidence=1.0)
+            peer.put(peer.keys.intent_direction, msg)
+            time.sleep(0.2)
+        assert wait_until(lambda: svc.counters.snapshot().get("StaleError", 0) >= 2)
+        time.sleep(0.3)
+        assert not [t for t in peer.drain() if t.direction == "down"]
 
 
 def test_spec_is_fetched_late_and_replaced_when_announced(policy_spec):

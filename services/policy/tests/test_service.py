@@ -54,6 +54,12 @@ def test_only_fresh_same_spec_same_episode_steering_is_used(engine, fast_tok):
         svc._steering = None
         svc.on_steering(msg)
         assert svc.usable_steering(obs)[1] == why
+    # forged or replayed: from the future (would outrank every later message), or valid for a day
+    for msg, counter in ((tokens(fast_tok, stamp=time.time() + 3600), "steering_refused_future"),
+                         (tokens(fast_tok, ttl=86_400.0), "steering_refused_ttl")):
+        svc._steering = None
+        svc.on_steering(msg)
+        assert svc._steering is None and svc.counters.snapshot()[counter] == 1
     # an older message never replaces a newer one
     svc._steering = None
     new, old = tokens(fast_tok, seq=2), tokens(fast_tok, seq=1, spec="spec-b", stamp=time.time() - 0.5)

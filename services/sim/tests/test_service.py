@@ -129,6 +129,16 @@ def test_out_of_range_chunk_is_refused(rig) -> None:
     assert all(s.holding and np.allclose(s.joint_velocity, 0, atol=1e-3) for s in client.states if s.step > 0)
 
 
+@pytest.mark.parametrize("rig", [(constant_chunk(0.3, horizon=5), {}, {})], indirect=True)
+def test_chunk_of_another_length_than_the_spec_is_refused(rig) -> None:
+    """The policy announced 10-step chunks: a 5-step one (truncated, or not the policy's) is never executed."""
+    sim, policy, client = rig
+    client.command(action="start", task="block_bowl", seed=0, max_steps=3)
+    client.wait_for("timeout")
+    assert "a 5-step chunk for spec fake" in client.wait_for("hold").detail["reason"]
+    assert all(s.holding and np.allclose(s.joint_velocity, 0, atol=1e-3) for s in client.states if s.step > 0)
+
+
 def test_bad_commands_are_typed_errors_and_nothing_starts(rig) -> None:
     sim, policy, client = rig
     assert "unknown task" in client.command(action="start", task="no_such_task")

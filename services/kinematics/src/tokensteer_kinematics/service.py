@@ -37,10 +37,14 @@ class KinematicsSettings(ServiceSettings):
     """Robot state older than this (since it arrived) is stale: no tokens are made from it (s)."""
     intent_hold_s: float = Field(default=1.0, gt=0.0, le=60.0)
     """An active intent not refreshed for this long is dropped (s)."""
+    intent_max_age_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    """An active intent stamped more than this before (or after: clock skew) now is refused as
+    stale: a replayed or delayed command must not steer (s)."""
     publish_hz: float = Field(default=CONTROL_HZ, gt=0.0, le=200.0)
     """Rate at which tokens are re-made from fresh state while an intent is active."""
-    spec_timeout_s: float = Field(default=0.5, gt=0.0, le=30.0)
-    """How long one spec query waits for the policy (s)."""
+    spec_timeout_s: float = Field(default=3.0, gt=0.0, le=30.0)
+    """How long one spec query waits for the policy (s): it is answered between decodes, which a
+    loaded CPU can stretch past a second (a restarted kinematics never got a spec at 0.5 s)."""
     spec_retry_s: float = Field(default=1.0, gt=0.0, le=60.0)
     """How often the spec is asked for again while none is known (s)."""
     damping_threshold: float = Field(default=0.05, gt=0.0)
@@ -125,6 +129,9 @@ class KinematicsService(Service):
             self._intent = None
             return
         try:
+            age = time.time() - intent.stamp
+            if abs(age) > self.settings.intent_max_age_s:
+                raise StaleError(f"intent stamped {age:+.3f} s ago (limit ±{self.settings.intent_max_age_s} s)")
             resolve_direction(intent.direction, intent.vector)
         except TokensteerError as exc:
             self._failed(exc)

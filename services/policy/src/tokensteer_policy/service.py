@@ -7,7 +7,8 @@
   (now <= expires, on the service's clock: sim time with `use_sim_time`), built for the
   current spec_version, for this episode (or for no particular episode), of the spec's shape and
   with ids in the FAST range, and not withdrawn by a later SteeringRelease (`keys.steering_release`);
-  otherwise the decode is unsteered.
+  otherwise the decode is unsteered. Tokens stamped in the future (beyond `clock_skew_s`) or valid
+  for longer than `steering_max_ttl_s` are refused on arrival.
 - `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w and the steering rule.
 - `keys.policy_trace` (pub): a DecodeTrace of every decode, published on the next tick (<= 0.1 s)
   so that computing its statistics never delays the chunk.
@@ -116,9 +117,14 @@ class PolicyService(Service):
                                                  "rule": self.rule.text()})
 
     def on_steering(self, msg: SteeringTokens) -> None:
+        """Keep the newest tokens; refuse (and count) any from the future or with an overlong life."""
         if msg.stamp <= self._released_at:
             return  # made before a release that already arrived
-        if self._steering is None or msg.stamp >= self._steering.stamp:
+        if msg.stamp > self.clock.now() + self.settings.clock_skew_s:  # the stamps are on the service clock
+            self.count("steering_refused_future")
+        elif msg.expires - msg.stamp > self.settings.steering_max_ttl_s:
+            self.count("steering_refused_ttl")
+        elif self._steering is None or msg.stamp >= self._steering.stamp:
             self._steering = msg
 
     def on_release(self, msg: SteeringRelease) -> None:

@@ -67,6 +67,12 @@ class PolicySettings(ServiceSettings):
     another) is answered StaleError without decoding: the sim's chunk deadline (0.5 s) would pass
     before a decode finished, and decoding it would delay the fresh query behind it (a backlog
     that never clears on a loaded CPU). None: decode every query."""
+    steering_max_ttl_s: float = Field(default=5.0, gt=0.0, le=60.0)
+    """Steering tokens that claim to stay valid longer than this after they were made are refused
+    on arrival (kinematics makes them for 0.3 s): a forged or replayed message steers no longer."""
+    clock_skew_s: float = Field(default=1.0, ge=0.0, le=60.0)
+    """Steering tokens stamped further than this in the future are refused on arrival (else one
+    message stamped years ahead would outrank every later one)."""
     steering_enabled: bool = True
     window_start: int = Field(default=0, ge=0, le=MAX_TOKENS)
     window_width: int = Field(default=2, ge=0, le=MAX_TOKENS)

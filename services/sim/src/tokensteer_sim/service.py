@@ -20,7 +20,7 @@ import numpy as np
 from tokensteer_proto import codec
 from tokensteer_proto import robot
 from tokensteer_proto.clock import SimClock
-from tokensteer_proto.errors import DecodeError, TokensteerError
+from tokensteer_proto.errors import DecodeError, SpecMismatchError, TokensteerError
 from tokensteer_proto.messages import (ActionChunk, CameraFrames, EpisodeCommand, EpisodeEvent, Observation, PolicySpec,
                                        RobotState, SceneState, SimTime, SteeringRelease, SteeringTokens, UserGoal)
 from tokensteer_proto.runtime import QueryError, Service
@@ -74,6 +74,8 @@ class Episode:
     """The images the current chunk was computed from: the recorded observation of its first step."""
     interrupted: bool = False
     """The open-loop chunk was cut short for a steering change: run the next chunk as soon as it comes."""
+    spec: PolicySpec | None = None
+    """The policy's spec at the start: a chunk of another length or spec version is refused."""
 
 
 class SimService(Service):
@@ -185,7 +187,7 @@ class SimService(Service):
             recorder = EpisodeRecorder(self.settings.record_root, episode_id, int(robot.CONTROL_HZ), width, height)
         self.episode = Episode(episode_id, cmd.task, cmd.seed, env.instruction, cmd.max_steps or self.settings.max_steps,
                                self.settings.execute_for(spec), recorder=recorder,
-                               next_step_at=time.monotonic() + CONTROL_PERIOD)
+                               next_step_at=time.monotonic() + CONTROL_PERIOD, spec=spec)
         event = self._event("started", {**cmd.detail, **env.task.layout(), "width": width, "height": height,
                                         "execute_steps": self.episode.execute_steps})
         self.publish(self.keys.sim_events, event)
@@ -315,6 +317,9 @@ class SimService(Service):
                     raise DecodeError(f"chunk answers {chunk.episode_id}@{chunk.step}, not {ep.episode_id}@{pending.step}")
                 if not chunk.valid:
                     raise DecodeError(f"policy marked the chunk invalid: {chunk.reason}")
+                if ep.spec is not None and (chunk.spec_version != ep.spec.spec_version or len(chunk.actions) != ep.spec.horizon):
+                    raise SpecMismatchError(f"a {len(chunk.actions)}-step chunk for spec {chunk.spec_version}; the policy "
+                                            f"announced {ep.spec.horizon} steps, spec {ep.spec.spec_version}")
                 actions = check_chunk(chunk.actions)
             except TokensteerError as exc:
                 self.count("invalid_chunks")
