@@ -70,22 +70,27 @@ def test_compose_defines_every_service():
     assert names == ["kinematics", "intent", "policy", "sim"]
 
 
-def test_compose_file_validates():
-    """`docker-compose config` parses and validates the file without a Docker engine."""
+def test_compose_file_validates(tmp_path):
+    """`docker-compose config` parses and validates the files without a Docker engine (the secured
+    overlay against a profile made by `tokensteer secure-init`)."""
     tool = next((t for t in ("docker-compose", "podman-compose") if subprocess.run(["which", t], capture_output=True).returncode == 0), None)
     if tool is None:
         pytest.fail("docker-compose is not installed; `./run test` installs it (Debian package docker-compose)")
-    for files in (["compose.yaml"], ["compose.yaml", "compose.gpu.yaml"]):
+    subprocess.run([*TOKENSTEER, "secure-init", str(tmp_path / "secure")], cwd=REPO, check=True, capture_output=True, timeout=60)
+    env = {**os.environ, "TOKENSTEER_SECURE_DIR": str(tmp_path / "secure")}
+    for files in (["compose.yaml"], ["compose.yaml", "compose.gpu.yaml"], ["compose.yaml", "compose.secure.yaml"]):
         args = [a for f in files for a in ("-f", f)]
-        result = subprocess.run([tool, *args, "config", "-q"], cwd=REPO, capture_output=True, text=True)
+        result = subprocess.run([tool, *args, "config"], cwd=REPO, capture_output=True, text=True, env=env)
         assert result.returncode == 0, result.stderr
+        if "compose.secure.yaml" in files:
+            assert "tls/router:7447" in result.stdout and "/secure/router.json5" in result.stdout
 
 
 def test_up_status_reject_kill_down(tmp_path):
     """All four services come up as processes, reject garbage, are reported when killed, and go down cleanly."""
-    up = Up(tmp_path, "--timeout", "150")  # torch + LeRobot imports can take a minute on a loaded 2-core box
+    up = Up(tmp_path, "--timeout", "400")  # torch + LeRobot + the embedded policy took 150 s on the loaded 2-core box
     try:
-        up.wait_for(r"\] up; ", timeout_s=180)  # printed once the state file is written
+        up.wait_for(r"\] up; ", timeout_s=420)  # printed once the state file is written
         up.wait_for(r"all 4 services alive in", timeout_s=1)
         state = up.state()
         rows = json.loads(up.cli("status", "--json"))
@@ -134,6 +139,33 @@ def test_a_sim_that_cannot_render_fails_the_launch_with_its_reason(tmp_path):
     finally:
         if up.proc.poll() is None:
             up.proc.kill()
+
+
+def test_restart_on_request_replaces_one_process_and_keeps_the_router(tmp_path):
+    """`tokensteer restart <service>` asks the running launcher (over Zenoh) to restart one process."""
+    up = Up(tmp_path, compose=REPO / "tests/support/compose.echo.yaml")
+    try:
+        up.wait_for(r"\] up; ", timeout_s=60)
+        before = up.state()
+        out = up.cli("restart", "echo")
+        assert re.match(r"echo: restarted, pid \d+, alive in [\d.]+ s", out), out
+        after = up.state()
+        assert after["pids"]["echo"] != before["pids"]["echo"] and after["pids"]["router"] == before["pids"]["router"]
+        assert not _pid_alive(before["pids"]["echo"])
+        assert [r["service"] for r in json.loads(up.cli("status", "--json"))] == ["echo"]
+        refused = subprocess.run([*TOKENSTEER, "restart", "nosuch"], cwd=REPO, env=up.env, capture_output=True, text=True, timeout=60)
+        assert refused.returncode == 1 and "LaunchError: unknown service 'nosuch'" in refused.stderr
+        # the router killed from outside: the launcher brings it back on the same port, the service reconnects
+        os.kill(before["pids"]["router"], signal.SIGKILL)
+        up.wait_for(r"router: restarted, pid", timeout_s=30)
+        assert up.state()["router"] == before["router"]
+        deadline = time.monotonic() + 30
+        while [r["service"] for r in json.loads(up.cli("status", "--json"))] != ["echo"]:
+            assert time.monotonic() < deadline, "the service never reconnected to the restarted router"
+            time.sleep(0.5)
+    finally:
+        up.proc.send_signal(signal.SIGINT)
+        assert up.proc.wait(timeout=30) == 0
 
 
 def test_two_deployments_at_once_do_not_hear_each_other(tmp_path):

@@ -9,7 +9,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
@@ -18,6 +18,9 @@ from tokensteer_proto.runtime import on_stop_signals
 from .definitions import load_definitions, with_keyboard
 from .launcher import Launcher, LaunchError, RunState, state_dir
 from .status import collect_status, format_status
+
+if TYPE_CHECKING:
+    from tokensteer_proto.settings import ZenohSettings
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Token Steering: steer a pi0-FAST policy with your intent.")
 
@@ -43,6 +46,7 @@ def up(
     only: Annotated[Optional[str], typer.Option(help="Comma-separated services to start (default: all).")] = None,
     timeout: Annotated[float, typer.Option(help="Seconds to wait for every service to be alive.")] = 30.0,
     keyboard: Annotated[bool, typer.Option(help="Steer from this terminal: the intent service runs the keyboard plugin here.")] = False,
+    secure: Annotated[bool, typer.Option(help="Secured profile: TLS, a login per service, deny-by-default ACL (docs/security.md).")] = False,
 ) -> None:
     """Start every service as a local process and supervise them until Ctrl-C or `tokensteer down`."""
     definitions = load_definitions()
@@ -60,12 +64,21 @@ def up(
     stop = threading.Event()
     on_stop_signals(stop.set)
     report = lambda line: typer.echo(f"[tokensteer] {line}")  # noqa: E731
-    launcher = Launcher(definitions, namespace=namespace or f"ts-{uuid.uuid4().hex[:8]}",
-                        router_listen=f"tcp/127.0.0.1:{port}", startup_timeout_s=timeout, report=report,
-                        interactive=frozenset({"intent"} if keyboard else ()))
+    namespace = namespace or f"ts-{uuid.uuid4().hex[:8]}"
+    profile = None
+    if secure:
+        from tokensteer_proto.keys import Keys
+
+        from .secure import write_profile
+
+        profile = write_profile(state_dir() / "secure" / namespace, Keys(namespace))
+        report(f"secured: TLS, usrpwd logins and a deny-by-default ACL in {profile.directory}")
+    launcher = Launcher(definitions, namespace=namespace, router_listen=f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}",
+                        startup_timeout_s=timeout, report=report, interactive=frozenset({"intent"} if keyboard else ()),
+                        state_file=_state_file(), secure=profile)
     code = 0
     try:
-        launcher.start().save(_state_file())
+        launcher.start()
         report("up; Ctrl-C or `tokensteer down` stops everything")
         launcher.supervise(stop)
     except LaunchError as exc:
@@ -74,6 +87,10 @@ def up(
     finally:
         codes = launcher.stop()
         _state_file().unlink(missing_ok=True)
+        if profile is not None:  # its passwords and keys served this deployment only
+            import shutil
+
+            shutil.rmtree(profile.directory, ignore_errors=True)
         report("down: " + ", ".join(f"{n}={c}" for n, c in codes.items()))
     raise typer.Exit(code)
 
@@ -99,26 +116,58 @@ def down(timeout: Annotated[float, typer.Option(help="Seconds to wait for a clea
 
 
 @app.command()
+def restart(
+    service: Annotated[str, typer.Argument(help="Service to restart (kinematics, intent, policy, sim) or `router`.")],
+    timeout: Annotated[float, typer.Option(help="Seconds to wait until it is alive again.")] = 120.0,
+) -> None:
+    """Restart one service (or the router) of the deployment `tokensteer up` runs; the others keep running."""
+    import zenoh
+
+    from tokensteer_proto import codec
+    from tokensteer_proto.keys import Keys
+    from tokensteer_proto.messages import LauncherCommand, LauncherEvent
+
+    if not _state_file().exists():
+        typer.echo("nothing is up", err=True)
+        raise typer.Exit(1)
+    state = RunState.load(_state_file())
+    command = LauncherCommand.now("cli", 1, action="restart", service=service)
+    with zenoh.open(state.zenoh_settings().to_config()) as session:
+        replies = list(session.get(Keys(state.namespace).launcher, payload=codec.encode(command), timeout=timeout))
+    if not replies:
+        typer.echo(f"no answer from the launcher within {timeout:.0f} s", err=True)
+        raise typer.Exit(1)
+    if replies[0].err is not None:
+        typer.echo(replies[0].err.payload.to_string(), err=True)
+        raise typer.Exit(1)
+    event = codec.decode(replies[0].ok.payload.to_bytes(), LauncherEvent)
+    typer.echo(f"{event.service}: restarted, pid {event.pid}, alive in {event.seconds:.1f} s")
+
+
+@app.command()
 def status(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON rows.")] = False,
     connect: Annotated[Optional[str], typer.Option(help="Router endpoint (default: the one `up` started).")] = None,
     namespace: Annotated[Optional[str], typer.Option(help="Namespace (default: the one `up` started).")] = None,
 ) -> None:
     """List live services with their heartbeat counters (in, out, rejected, ...)."""
-    connect, namespace = _deployment(connect, namespace)
-    rows = collect_status([connect], namespace)
+    connect, namespace, settings = _deployment(connect, namespace)
+    rows = collect_status([connect], namespace, settings=settings)
     typer.echo(json.dumps(rows) if as_json else format_status(rows))
 
 
-def _deployment(connect: Optional[str], namespace: Optional[str]) -> tuple[str, str]:
-    """Router endpoint and namespace: as given, else those of the deployment `up` started."""
+def _deployment(connect: Optional[str], namespace: Optional[str]) -> tuple[str, str, Optional[ZenohSettings]]:
+    """Router endpoint, namespace and Zenoh settings (the secured login and TLS of `up --secure`):
+    as given, else those of the deployment `up` started (settings None: a plain client)."""
+    settings = None
     if connect is None or namespace is None:
         if not _state_file().exists():
             typer.echo("nothing is up (or pass --connect and --namespace)", err=True)
             raise typer.Exit(1)
         state = RunState.load(_state_file())
         connect, namespace = connect or state.router[0], namespace or state.namespace
-    return connect, namespace
+        settings = state.zenoh_settings().model_copy(update={"connect": [connect]})
+    return connect, namespace, settings
 
 
 @app.command()
@@ -171,10 +220,29 @@ def view(
     from tokensteer_view.service import ViewService
     from tokensteer_view.settings import ViewSettings
 
-    connect, namespace = _deployment(connect, namespace)
-    settings = ViewSettings(namespace=namespace, instance=f"view-{os.getpid()}", zenoh=ZenohSettings(mode="client", connect=[connect]),
+    connect, namespace, zenoh_settings = _deployment(connect, namespace)
+    zenoh_settings = zenoh_settings or ZenohSettings(mode="client", connect=[connect])
+    settings = ViewSettings(namespace=namespace, instance=f"view-{os.getpid()}", zenoh=zenoh_settings,
                             viewer=viewer, viewer_url=viewer_url, save_dir=save_dir, bind=bind, grpc_port=grpc_port, web_port=web_port)
     raise typer.Exit(ViewService(settings).run())
+
+
+@app.command("secure-init")
+def secure_init(
+    directory: Annotated[Path, typer.Argument(help="Where to write the profile (must not exist).")] = Path("secure"),
+    namespace: Annotated[str, typer.Option(help="Deployment namespace the ACL is written for.")] = "default",
+    host: Annotated[Optional[list[str]], typer.Option(help="Extra name or IP the router's certificate is valid for (repeatable).")] = None,
+) -> None:
+    """Write a secured profile for compose (compose.secure.yaml): logins, ACL, CA and router certificate."""
+    from tokensteer_proto.keys import Keys
+
+    from .secure import write_profile
+
+    if directory.exists():
+        typer.echo(f"{directory} exists; remove it or choose another directory", err=True)
+        raise typer.Exit(2)
+    profile = write_profile(directory, Keys(namespace), host or [])
+    typer.echo(f"wrote {', '.join(sorted(p.name for p in profile.directory.iterdir()))} to {profile.directory}")
 
 
 @app.command()

@@ -27,7 +27,7 @@ from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent,
 from tokensteer_proto.robot import CONTROL_HZ
 
 from .definitions import ServiceDefinition, load_definitions
-from .launcher import Launcher, client_settings
+from .launcher import Launcher
 
 @dataclass
 class DemoOptions:
@@ -230,7 +230,7 @@ def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dic
                         report=report, sim_time=not options.real_time)
     try:
         launcher.start()
-        with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as session:
+        with zenoh.open(launcher.client_settings().to_config()) as session:
             result = watch_episode(session, launcher.keys, options, report)
     finally:
         launcher.stop()

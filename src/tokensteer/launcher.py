@@ -5,12 +5,15 @@ starts each service from its compose definition as a Zenoh client of that router
 namespace, waits for each liveliness token, then supervises: a process that exits or loses its
 liveliness is reported. Stopping (Ctrl-C, SIGTERM, `tokensteer down`) terminates every child and
 reports exit codes. Children also get SIGTERM from the kernel if the launcher itself dies.
+A service (or the router) is restarted on request: `restart()` here, or a LauncherCommand query
+on `keys.launcher` (`tokensteer restart <service>`), handled by the supervising loop.
 """
 
 from __future__ import annotations
 
 import ctypes
 import json
+from concurrent.futures import Future
 import os
 import queue
 import signal
@@ -24,10 +27,14 @@ from pathlib import Path
 
 import zenoh
 
+from tokensteer_proto import codec
+from tokensteer_proto.errors import DecodeError
 from tokensteer_proto.keys import Keys
+from tokensteer_proto.messages import LauncherCommand, LauncherEvent
 from tokensteer_proto.settings import ZenohSettings
 
 from .definitions import ServiceDefinition
+from .secure import OPERATOR, Profile
 
 _PR_SET_PDEATHSIG = 1
 
@@ -52,6 +59,14 @@ class RunState:
     pids: dict[str, int] = field(default_factory=dict)
     """Service name -> pid, plus `router`."""
     log_dir: str = ""
+    secure_dir: str = ""
+    """The secured profile's directory (`up --secure`), else empty."""
+
+    def zenoh_settings(self) -> ZenohSettings:
+        """How the operator's tools join this deployment (logged in as the operator when secured)."""
+        if self.secure_dir:
+            return Profile.load(Path(self.secure_dir)).client_settings(OPERATOR, self.router)
+        return client_settings(self.router)
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -103,6 +118,8 @@ class Launcher:
         report: Callable[[str], None] = print,
         interactive: frozenset[str] = frozenset(),
         sim_time: bool = False,
+        state_file: Path | None = None,
+        secure: Profile | None = None,
     ) -> None:
         self.definitions = definitions
         self.interactive = interactive
@@ -114,6 +131,10 @@ class Launcher:
         self.router_listen = router_listen
         self.startup_timeout_s = startup_timeout_s
         self.report = report
+        self.state_file = state_file
+        """Where the RunState is written once everything is alive, and again after each restart."""
+        self.secure = secure
+        """With a profile: the router authenticates every session, enforces its ACL and speaks TLS only."""
         self.log_dir = state_dir() / "runs" / namespace
         self.router_endpoints: list[str] = []
         self._router: subprocess.Popen[str] | None = None
@@ -125,6 +146,11 @@ class Launcher:
         self._health: object | None = None
         self._last_beat: dict[str, float] = {}
         self._silent: set[str] = set()
+        self._requests: queue.Queue[zenoh.Query | tuple[str, Future]] = queue.Queue(maxsize=16)
+        self._control: object | None = None
+        self._seq = 0
+        self.rejected = 0
+        """Malformed requests on `keys.launcher`, answered with an error and otherwise ignored."""
         self.alive: set[str] = set()
 
     # ----- start ----------------------------------------------------------------------------
@@ -132,7 +158,7 @@ class Launcher:
         """Start router and services; return once every service is alive. Raises LaunchError."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._start_router()
-        self._session = zenoh.open(client_settings(self.router_endpoints).to_config())
+        self._session = zenoh.open(self.client_settings().to_config())
         self._liveliness = self._session.liveliness().declare_subscriber(
             self.keys.alive(), lambda s: self._alive_events.put((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)), history=True
         )
@@ -140,19 +166,35 @@ class Launcher:
         self._health = self._session.declare_subscriber(
             self.keys.health(), lambda s: self._last_beat.__setitem__(str(s.key_expr).split("/")[-2], time.monotonic())
         )
+        self._control = self._session.declare_queryable(self.keys.launcher, self._enqueue_request)
         started = time.monotonic()
         for definition in self.definitions:
             self._start_service(definition)
         self._wait_alive(started)
         self.report(f"all {len(self.definitions)} services alive in {time.monotonic() - started:.1f} s "
                     f"(namespace {self.keys.namespace}, router {', '.join(self.router_endpoints)}, logs {self.log_dir})")
+        return self._save_state()
+
+    def client_settings(self) -> ZenohSettings:
+        """How the launcher (and tools acting for the operator) join the router."""
+        if self.secure is not None:
+            return self.secure.client_settings(OPERATOR, self.router_endpoints)
+        return client_settings(self.router_endpoints)
+
+    def _save_state(self) -> RunState:
         pids = {n: p.pid for n, p in self._procs.items()} | {"router": self._router.pid}
-        return RunState(self.keys.namespace, self.router_endpoints, os.getpid(), pids, str(self.log_dir))
+        state = RunState(self.keys.namespace, self.router_endpoints, os.getpid(), pids, str(self.log_dir),
+                         str(self.secure.directory) if self.secure else "")
+        if self.state_file is not None:
+            state.save(self.state_file)
+        return state
 
     def _start_router(self) -> None:
-        log = open(self.log_dir / "router.log", "w")
+        log = open(self.log_dir / "router.log", "a")
+        listen = self.router_endpoints[0] if self.router_endpoints else self.router_listen  # a restart keeps the port
+        env = {**os.environ, **(self.secure.router_env() if self.secure else {})}
         self._router = subprocess.Popen(
-            [sys.executable, "-m", "tokensteer.router", self.router_listen],
+            [sys.executable, "-m", "tokensteer.router", listen], env=env,
             stdout=subprocess.PIPE, stderr=log, text=True, preexec_fn=_die_with_parent, start_new_session=True,
         )
         line = self._router.stdout.readline() if self._router.stdout else ""
@@ -173,11 +215,13 @@ class Launcher:
         })
         if self.sim_time:
             env.update({"TOKENSTEER_USE_SIM_TIME": "true", "TOKENSTEER_LOCKSTEP": "true"})
+        if self.secure is not None:
+            env.update(self.secure.client_env(definition.name))
         return env
 
     def _start_service(self, definition: ServiceDefinition) -> None:
         command = [sys.executable if part == "python" else part for part in definition.command]
-        log = open(self.log_dir / f"{definition.name}.log", "wb")
+        log = open(self.log_dir / f"{definition.name}.log", "ab")  # a restart appends: the old run's last words stay
         interactive = definition.name in self.interactive
         self._procs[definition.name] = subprocess.Popen(
             command, env=self._environment(definition), stdout=log, stderr=subprocess.STDOUT,
@@ -185,12 +229,12 @@ class Launcher:
         )
         self.report(f"{definition.name}: started pid {self._procs[definition.name].pid}: {' '.join(definition.command)}")
 
-    def _wait_alive(self, started: float) -> None:
-        wanted = {d.name for d in self.definitions}
+    def _wait_alive(self, started: float, wanted: set[str] | None = None) -> None:
+        wanted = {d.name for d in self.definitions} if wanted is None else wanted
         while not wanted <= self.alive:
             self._drain_alive()
             for name, proc in self._procs.items():
-                if proc.poll() is not None:
+                if name in wanted and proc.poll() is not None:
                     log = self.log_dir / f"{name}.log"
                     raise LaunchError(f"{name} {_describe_exit(proc.returncode)} before it was alive: {_last_line(log)} (log {log})")
             if time.monotonic() - started > self.startup_timeout_s:
@@ -208,10 +252,99 @@ class Launcher:
             (self.alive.add if up else self.alive.discard)(service)
             changes.append((service, up))
 
+    # ----- restart --------------------------------------------------------------------------
+    def restart(self, name: str, grace_s: float = 5.0) -> LauncherEvent:
+        """Stop `name` (a service, or `router`) if it still runs, start it again, and wait until it is
+        alive (a service: its liveliness token; the router: its locator line). Call it from the
+        thread that supervises (requests from elsewhere go through `keys.launcher`)."""
+        started = time.monotonic()
+        if name == "router":
+            assert self._router is not None
+            self._end(name, self._router, grace_s)
+            self._start_router()
+            self._exited.discard(name)
+            pid = self._router.pid
+        else:
+            definition = next((d for d in self.definitions if d.name == name), None)
+            if definition is None:
+                raise LaunchError(f"unknown service {name!r}; this deployment runs {[d.name for d in self.definitions]} and the router")
+            self._end(name, self._procs[name], grace_s)
+            self._wait_gone(name, grace_s)
+            self._exited.discard(name)
+            self._start_service(definition)
+            self._wait_alive(time.monotonic(), {name})
+            pid = self._procs[name].pid
+        seconds = time.monotonic() - started
+        self._save_state()
+        self.report(f"{name}: restarted, pid {pid}, alive in {seconds:.1f} s")
+        self._seq += 1
+        return LauncherEvent.now("launcher", self._seq, service=name, kind="restarted", pid=pid, seconds=seconds)
+
+    def _end(self, name: str, proc: subprocess.Popen, grace_s: float) -> None:
+        """SIGTERM, then SIGKILL after `grace_s` (a frozen process only obeys SIGKILL)."""
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self._exited.add(name)
+
+    def _wait_gone(self, name: str, timeout_s: float) -> None:
+        """Until the old process's liveliness token is withdrawn (its instance key is reused)."""
+        deadline = time.monotonic() + timeout_s
+        while name in self.alive and time.monotonic() < deadline:
+            self._drain_alive()
+            time.sleep(0.02)
+        self.alive.discard(name)
+
+    def request_restart(self, name: str) -> Future:
+        """Ask the supervising loop (from any thread) to restart `name`; the Future holds the LauncherEvent."""
+        future: Future = Future()
+        self._requests.put((name, future), timeout=5.0)
+        return future
+
+    def _enqueue_request(self, query: zenoh.Query) -> None:
+        """Zenoh callback: only enqueue (never reply from here); past 16 waiting, a request is
+        dropped unanswered and counted, and the caller's deadline ends its wait."""
+        try:
+            self._requests.put_nowait(query)
+        except queue.Full:
+            self.rejected += 1
+
+    def _serve_requests(self) -> None:
+        while True:
+            try:
+                request = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(request, tuple):
+                name, future = request
+                try:
+                    future.set_result(self.restart(name))
+                except Exception as exc:
+                    future.set_exception(exc)
+                continue
+            try:
+                if request.payload is None:
+                    raise DecodeError("a launcher command needs a LauncherCommand payload")
+                command = codec.decode(request.payload.to_bytes(), LauncherCommand)
+                request.reply(request.key_expr, codec.encode(self.restart(command.service)))
+            except DecodeError as exc:  # counted, not reported: a flood of garbage must not flood the terminal
+                self.rejected += 1
+                request.reply_err(f"{type(exc).__name__}: {exc}")
+            except LaunchError as exc:
+                self.report(f"request refused: {exc}")
+                request.reply_err(f"{type(exc).__name__}: {exc}")
+            finally:
+                request.drop()
+
     # ----- supervise ------------------------------------------------------------------------
     def supervise(self, stop: threading.Event, heartbeat_deadline_s: float = 3.0) -> None:
-        """Report liveliness changes, missed heartbeats and exits until `stop` is set."""
+        """Report liveliness changes, missed heartbeats and exits, and serve restart requests, until `stop` is set."""
         while not stop.wait(0.1):
+            self._serve_requests()
             for service, up in self._drain_alive():
                 self.report(f"{service}: liveliness {'regained' if up else 'lost'}")
             now = time.monotonic()
@@ -227,6 +360,15 @@ class Launcher:
                 if name not in self._exited and proc.poll() is not None:
                     self._exited.add(name)
                     self.report(f"{name}: {_describe_exit(proc.returncode)}")
+            if self._router is not None and self._router.poll() is not None:
+                # every service depends on it: bring it back on the same port at once (the
+                # services' Zenoh sessions reconnect by themselves, the launcher's too)
+                self.report(f"router: {_describe_exit(self._router.returncode)}; restarting it")
+                try:
+                    self.restart("router")
+                except LaunchError as exc:
+                    self.report(f"router: restart failed: {exc}")
+                    time.sleep(1.0)
 
     # ----- stop -----------------------------------------------------------------------------
     def stop(self, grace_s: float = 10.0) -> dict[str, int | None]:
@@ -246,7 +388,7 @@ class Launcher:
             codes[name] = proc.returncode
             self.report(f"{name}: {_describe_exit(proc.returncode)}")
         if self._session is not None:
-            self._session.close()
+            self._session.close()  # also withdraws the launcher's queryable
             self._session = None
         if self._router is not None and self._router.poll() is None:
             self._router.terminate()

@@ -13,12 +13,14 @@ import threading
 import zenoh
 
 from tokensteer_proto.runtime import on_stop_signals
-from tokensteer_proto.settings import ZenohSettings
+from tokensteer_proto.settings import ServiceSettings
 
 
 def run_router(listen: list[str], lease_ms: int = 10_000) -> int:
-    """Route until SIGTERM/SIGINT. Multicast scouting stays off."""
-    settings = ZenohSettings(mode="router", listen=listen, lease_ms=lease_ms)
+    """Route until SIGTERM/SIGINT. Multicast scouting stays off. The access control, user
+    dictionary and TLS settings come from the environment (`TOKENSTEER_ZENOH__ACL_FILE`,
+    `..._USRPWD_DICTIONARY_FILE`, `..._TLS_CERT`/`_TLS_KEY`: see tokensteer/secure.py)."""
+    settings = ServiceSettings().zenoh.model_copy(update={"mode": "router", "listen": listen, "lease_ms": lease_ms})
     stop = threading.Event()
     on_stop_signals(stop.set)
     with zenoh.open(settings.to_config()) as session:

@@ -13,8 +13,9 @@ from tokensteer_proto.messages import ServiceHealth
 from tokensteer_proto.settings import ZenohSettings
 
 
-def collect_status(router: list[str], namespace: str, listen_s: float = 1.5) -> list[dict]:
-    """One row per live service: liveliness plus its newest ServiceHealth (heard within `listen_s`)."""
+def collect_status(router: list[str], namespace: str, listen_s: float = 1.5, settings: ZenohSettings | None = None) -> list[dict]:
+    """One row per live service: liveliness plus its newest ServiceHealth (heard within `listen_s`).
+    `settings` joins a secured deployment (default: a plain client of `router`)."""
     keys = Keys(namespace)
     health: dict[str, ServiceHealth] = {}
 
@@ -25,7 +26,7 @@ def collect_status(router: list[str], namespace: str, listen_s: float = 1.5) -> 
             return
         health[f"{beat.service}/{beat.instance}"] = beat
 
-    with zenoh.open(ZenohSettings(mode="client", connect=router).to_config()) as session:
+    with zenoh.open((settings or ZenohSettings(mode="client", connect=router)).to_config()) as session:
         subscriber = session.declare_subscriber(keys.health(), on_health)
         alive = sorted("/".join(str(r.ok.key_expr).split("/")[-2:]) for r in session.liveliness().get(keys.alive(), timeout=1.0) if r.ok)
         time.sleep(listen_s)

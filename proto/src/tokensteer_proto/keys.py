@@ -114,6 +114,12 @@ class Keys:
         everything it does at that time."""
         return f"{self.prefix}/clock/sync/{service}"
 
+    # the local launcher (`tokensteer up`)
+    @property
+    def launcher(self) -> str:
+        """LauncherCommand -> LauncherEvent (queryable)."""
+        return f"{self.prefix}/launcher/command"
+
     # every service
     def alive(self, service: str = "*", instance: str = "*") -> str:
         """Liveliness token of a running service."""

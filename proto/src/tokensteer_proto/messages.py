@@ -484,6 +484,24 @@ class ServiceHealth(Message):
     detail: Text = ""
 
 
+class LauncherCommand(Message):
+    """Ask the launcher of a local deployment (`tokensteer up`) to restart one of its processes."""
+
+    action: Literal["restart"]
+    service: Name
+    """A service name from compose.yaml, or `router`."""
+
+
+class LauncherEvent(Message):
+    """What the launcher did: its answer to a LauncherCommand."""
+
+    service: Name
+    kind: Literal["restarted"]
+    pid: Annotated[int, Field(ge=1)]
+    seconds: Annotated[float, Field(ge=0.0)]
+    """From the request until the restarted process was alive again."""
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     RawIntentSample,
     DirectionIntent,
@@ -502,5 +520,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ServiceHealth,
     SceneState,
     CameraFrames,
+    LauncherCommand,
+    LauncherEvent,
 )
 """Every wire message; the codec refuses any other."""

@@ -17,6 +17,8 @@ from .messages import (
     DirectionIntent,
     EpisodeCommand,
     EpisodeEvent,
+    LauncherCommand,
+    LauncherEvent,
     Message,
     NormStats,
     Observation,
@@ -111,6 +113,8 @@ def sample_messages(sender: str = "test", seed: int = 0) -> list[Message]:
         UserGoal(**head(20), episode_id="ep-1", step=6, goal=np.array([0.5, 0.1, 0.2]), reason="heading to a wrong object"),
         EpisodeCommand(**head(21), action="start", task="block_bowl", seed=8, detail={"user": "script", "script": "1 left"}),
         ServiceHealth(**head(15), service="sim", instance="sim-0", state="ok", uptime_s=3.5, counters={"in": 4, "rejected": 1}, listen=["tcp/127.0.0.1:7447"], keys=["a/b"], served=["a/c"]),
+        LauncherCommand(**head(16), action="restart", service="policy"),
+        LauncherEvent(**head(17), service="policy", kind="restarted", pid=4242, seconds=7.5),
     ]
 
 
