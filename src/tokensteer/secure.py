@@ -47,14 +47,15 @@ class Grants:
 def grants(keys: Keys) -> dict[str, Grants]:
     """Every user of a deployment and what it may do. Services get exactly the keys they use."""
     return {
-        "kinematics": Grants(publish=(keys.steering_tokens,), ask=(keys.policy_spec,),
+        "kinematics": Grants(publish=(keys.steering_tokens, keys.steering_release), ask=(keys.policy_spec,),
                              subscribe=(keys.intent_direction, keys.policy_spec, keys.robot_state)),
         # the scripted oracle plugin reads the robot's state and the episode events
         "intent": Grants(publish=(keys.intent_direction, keys.intent_raw()), subscribe=(keys.robot_state, keys.sim_events)),
         "policy": Grants(publish=(keys.policy_spec, keys.policy_trace), serve=(keys.policy_spec, keys.policy_infer),
-                         subscribe=(keys.policy_control, keys.steering_tokens)),
-        "sim": Grants(publish=(keys.sim_events, keys.robot_state), serve=(keys.sim_episode,),
-                      ask=(keys.policy_spec, keys.policy_infer)),
+                         subscribe=(keys.policy_control, keys.steering_tokens, keys.steering_release)),
+        # the sim watches the steering (its interrupt) and publishes the scene and cameras for viewers
+        "sim": Grants(publish=(keys.sim_events, keys.robot_state, keys.sim_scene, keys.sim_cameras), serve=(keys.sim_episode,),
+                      subscribe=(keys.steering_tokens, keys.steering_release), ask=(keys.policy_spec, keys.policy_infer)),
         OPERATOR: Grants(publish=(keys.policy_control,), subscribe=(f"{keys.prefix}/**",), serve=(keys.launcher,),
                          ask=(keys.sim_episode, keys.policy_spec, keys.launcher), watch_alive=True),
     }
