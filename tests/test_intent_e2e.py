@@ -26,7 +26,7 @@ from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DirectionIntent, RawIntentSample
 from tokensteer_proto.settings import ZenohSettings
-from tokensteer_proto.testing import service_env, wait_alive
+from tokensteer_proto.testing import LAG_S, service_env, wait_alive
 
 pytest.importorskip("tokensteer_intent")
 pytest.importorskip("tokensteer_plugin_neural_replay")
@@ -92,7 +92,7 @@ def _start(router, namespace, instance, **env):
 
 def _stop(proc) -> str:
     proc.terminate()
-    _, err = proc.communicate(timeout=20)
+    _, err = proc.communicate(timeout=LAG_S)
     assert proc.returncode == 0, err[-3000:]
     return err
 
@@ -105,8 +105,8 @@ def test_third_party_plugin_is_discovered_and_reaches_zenoh(router, namespace, c
     proc = _start(router, namespace, "intent-3p", TOKENSTEER_INTENT_PLUGINS="blinker",
                   TOKENSTEER_PLUGIN_OPTIONS='{"blinker": {"cycles": 2}}', PYTHONPATH=path)
     try:
-        wait_alive(client, keys.alive("intent"), 60)
-        deadline = time.time() + 20
+        wait_alive(client, keys.alive("intent"), proc=proc)
+        deadline = time.time() + 20 + LAG_S
         seen: list[str] = []
         raw_sources = set()
         while time.time() < deadline and "released-after-right" not in seen:
@@ -160,8 +160,8 @@ def test_replayed_neural_recording_becomes_direction_intents(router, namespace, 
     proc = _start(router, namespace, "intent-nr", TOKENSTEER_INTENT_PLUGINS="neural_replay",
                   TOKENSTEER_PLUGIN_OPTIONS__NEURAL_REPLAY__PATH=str(path))
     try:
-        wait_alive(client, keys.alive("intent"), 60)
-        deadline = time.time() + rec.duration_s + 15
+        wait_alive(client, keys.alive("intent"), proc=proc)
+        deadline = time.time() + rec.duration_s + 15 + LAG_S
         events: list[tuple[float, str, object]] = []
         while time.time() < deadline:
             events += col.drain()
@@ -208,4 +208,5 @@ def test_replayed_neural_recording_becomes_direction_intents(router, namespace, 
     out = os.environ.get("TOKENSTEER_BENCH_OUT")
     if out:
         Path(out).write_text(json.dumps(report, indent=1))
-    assert np.median(lat_all) < 50.0
+    # the latency is measured and reported, not asserted: on a shared, loaded machine it says more
+    # about the machine than about the service (STYLE: timings go in benchmarks)

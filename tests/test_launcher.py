@@ -16,10 +16,13 @@ import pytest
 import zenoh
 
 from tokensteer.definitions import load_definitions
-from tokensteer_proto.settings import ZenohSettings
+from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
 
 REPO = Path(__file__).resolve().parents[1]
 TOKENSTEER = [sys.executable, "-m", "tokensteer"]
+UP_S = startup_timeout_s() + 30
+"""How long a test waits for `up` to say it is up: the launcher's own start deadline (it reports a
+service that is not alive by then, or one that died, and exits), plus its router and reporting."""
 
 
 class Up:
@@ -86,11 +89,12 @@ def test_compose_file_validates(tmp_path):
             assert "tls/router:7447" in result.stdout and "/secure/router.json5" in result.stdout
 
 
+@pytest.mark.timeout(UP_S + 150)
 def test_up_status_reject_kill_down(tmp_path):
     """All four services come up as processes, reject garbage, are reported when killed, and go down cleanly."""
-    up = Up(tmp_path, "--timeout", "400")  # torch + LeRobot + the embedded policy took 150 s on the loaded 2-core box
+    up = Up(tmp_path)  # torch + LeRobot + the embedded policy took 150 s on the loaded 2-core box
     try:
-        up.wait_for(r"\] up; ", timeout_s=420)  # printed once the state file is written
+        up.wait_for(r"\] up; ", timeout_s=UP_S)  # printed once the state file is written
         up.wait_for(r"all 4 services alive in", timeout_s=1)
         state = up.state()
         rows = json.loads(up.cli("status", "--json"))
@@ -133,7 +137,7 @@ def test_a_sim_that_cannot_render_fails_the_launch_with_its_reason(tmp_path):
     and `up` says why in one line."""
     up = Up(tmp_path, "--only", "sim", PYOPENGL_PLATFORM="osmesa")
     try:
-        line = up.wait_for(r"launch failed: ", timeout_s=90)
+        line = up.wait_for(r"launch failed: ", timeout_s=UP_S)
         assert re.search(r"sim exited with code 3 before it was alive: tokensteer_sim: cannot start: MuJoCo cannot render", line), line
         assert up.proc.wait(timeout=30) == 1
     finally:
@@ -145,7 +149,7 @@ def test_restart_on_request_replaces_one_process_and_keeps_the_router(tmp_path):
     """`tokensteer restart <service>` asks the running launcher (over Zenoh) to restart one process."""
     up = Up(tmp_path, compose=REPO / "tests/support/compose.echo.yaml")
     try:
-        up.wait_for(r"\] up; ", timeout_s=60)
+        up.wait_for(r"\] up; ", timeout_s=UP_S)
         before = up.state()
         out = up.cli("restart", "echo")
         assert re.match(r"echo: restarted, pid \d+, alive in [\d.]+ s", out), out
@@ -173,7 +177,7 @@ def test_two_deployments_at_once_do_not_hear_each_other(tmp_path):
     a, b = Up(tmp_path / "a", "--namespace", "run-a", compose=compose), Up(tmp_path / "b", "--namespace", "run-b", compose=compose)
     try:
         for up in (a, b):
-            up.wait_for(r"\] up; ", timeout_s=30)
+            up.wait_for(r"\] up; ", timeout_s=UP_S)
         state_a, state_b = a.state(), b.state()
         assert state_a["router"] != state_b["router"]
         # Ask a's router about b's namespace, and b's about a's: nobody is there.

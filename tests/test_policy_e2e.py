@@ -9,11 +9,16 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from tokensteer_proto import codec, fast
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import ActionChunk, DecodeTrace, PolicySpec, SteeringControl, SteeringRule, SteeringTokens
-from tokensteer_proto.testing import service_env, wait_alive
+from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
+from tokensteer_proto.testing import LAG_S, service_env, wait_alive
+
+# the policy's start (torch, LeRobot) may take up to the start deadline on a loaded machine
+pytestmark = pytest.mark.timeout(startup_timeout_s() + 120)
 
 pytest.importorskip("tokensteer_policy")
 from tokensteer_policy.testing import constant_chunk, make_obs  # noqa: E402
@@ -24,10 +29,18 @@ def policy(router, namespace, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "tokensteer_policy"],
                             env=service_env(router, namespace, "pol-1", TOKENSTEER_BACKEND="tiny",
                                             TOKENSTEER_TINY_DIR=str(tmp_path / "tiny"), TOKENSTEER_WINDOW_WIDTH="2",
-                                            TOKENSTEER_MAX_LEN="120"))
-    yield Keys(namespace)
-    proc.terminate()
-    assert proc.wait(timeout=20) == 0
+                                            TOKENSTEER_MAX_LEN="120",
+                                            # the steering rules are under test, not timing: a query the
+                                            # starved process reaches late is still decoded, not StaleError
+                                            TOKENSTEER_INFER_MAX_WAIT_S="60"))
+    keys = Keys(namespace)
+    try:
+        with zenoh.open(ZenohSettings(mode="client", connect=router).to_config()) as session:
+            wait_alive(session, keys.alive("policy"), proc=proc)
+        yield keys
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=LAG_S) == 0  # torch's interpreter teardown took > 20 s on the loaded box
 
 
 def _get(client, key, payload, model, timeout=20.0):
@@ -40,7 +53,6 @@ def _get(client, key, payload, model, timeout=20.0):
 
 def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, policy):
     keys = policy
-    wait_alive(client, keys.alive("policy"), 90)
     spec = _get(client, keys.policy_spec, None, PolicySpec)
     assert (spec.horizon, spec.action_dim, spec.normalization) == (10, 8, "quantile")
     tok = fast.load_blob(dict(spec.tokenizer_files))

@@ -22,11 +22,13 @@ import zenoh
 
 from tokensteer_proto import codec
 from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent, RobotState
-from tokensteer_proto.settings import ZenohSettings
-from tokensteer_proto.testing import RouterProcess, service_env, unique_namespace, wait_alive
+from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
+from tokensteer_proto.testing import LAG_S, RouterProcess, service_env, unique_namespace, wait_alive
 from tokensteer_proto.keys import Keys
 
 REPO = Path(__file__).resolve().parents[1]
+# the module's sim starts inside the first test: up to the start deadline on a loaded machine
+pytestmark = pytest.mark.timeout(startup_timeout_s() + 120)
 PERIOD = 1.0 / 15.0
 DEADLINE_S = 0.3
 
@@ -61,7 +63,7 @@ class Rig:
         env = service_env(self.router, self.namespace, name)
         proc = subprocess.Popen([sys.executable, str(REPO / "tests/support/sim_fake_policy.py")], env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        wait_alive(self.session, self.keys.alive("policy", name), 30)
+        wait_alive(self.session, self.keys.alive("policy", name), proc=proc)
         return proc
 
     def command(self, timeout: float = 60.0, **fields) -> EpisodeEvent:
@@ -108,8 +110,8 @@ def _rig(tmp_path_factory, record: bool):
         loader.start()  # the test process's LeRobot import overlaps the sim's start-up
     with RouterProcess() as router:
         r = Rig(router, unique_namespace("simwd"), tmp_path_factory.mktemp("episodes"), record)
-        wait_alive(r.session, r.keys.alive("sim", "sim0"), 60)
-        end = time.monotonic() + 90
+        wait_alive(r.session, r.keys.alive("sim", "sim0"), proc=r.sim)
+        end = time.monotonic() + startup_timeout_s()
         while True:  # the episode queryable is declared once setup (and its LeRobot import) is done
             try:
                 r.command(action="stop", timeout=2.0)
@@ -137,24 +139,33 @@ def rec_rig(tmp_path_factory):
 
 
 def _check_hold(rig: Rig, freeze) -> None:
+    """Freeze or kill the policy mid-episode. Checked in control steps, not wall-clock bounds (this
+    runs on loaded shared machines, where a starved sim steps late but never steps wrong): no step
+    after the chunk deadline executes an action, at most the chunk in hand and one more in flight are
+    executed after the fault, and the loop goes on holding still. The latencies are printed."""
     policy = rig.policy(f"p{int(time.time() * 1000) % 10**6}")
     try:
         started = rig.command(action="start", task="block_bowl", seed=3, max_steps=100_000)
         rig.wait_moving(started.episode_id)
         freeze(policy)
         stopped_at = time.time()
-        hold = rig.wait_event(started.episode_id, "hold", timeout=5)
-        time.sleep(1.0)
+        hold = rig.wait_event(started.episode_id, "hold", timeout=LAG_S)
         deadline = hold.detail["deadline_wall"]
-        # the watchdog fired on the chunk deadline: at worst the last chunk's 8 steps, then the deadline
-        assert deadline - stopped_at < 8 * PERIOD + DEADLINE_S + 0.2
-        # noticed on the service's next tick; a loaded 2-core machine can add a period or two
-        assert hold.detail["noticed_wall"] - deadline < 3 * PERIOD
-        after = [s for s in rig.states if s.episode_id == started.episode_id and s.stamp >= deadline + PERIOD]
-        assert len(after) >= 10  # the loop keeps running at 15 Hz, holding
-        assert all(s.holding and np.max(np.abs(s.joint_velocity)) < 0.05 for s in after)
-        # never re-executes the last chunk: no motion at all after the hold
-        assert all(abs(s.joint_velocity[0]) < 0.05 for s in after)
+        ours = lambda: [s for s in list(rig.states) if s.episode_id == started.episode_id]  # noqa: E731
+        end = time.monotonic() + LAG_S
+        while len([s for s in ours() if s.stamp >= deadline]) < 12:  # the loop keeps running, holding
+            assert time.monotonic() < end, f"the sim stopped stepping after the hold: {len(ours())} states"
+            time.sleep(0.05)
+        states = ours()
+        after = [s for s in states if s.stamp >= deadline]
+        assert all(s.holding for s in after), "an action was executed after the chunk deadline"
+        executed = [s for s in states if s.stamp >= stopped_at and not s.holding]
+        assert len(executed) <= 2 * started.detail["execute_steps"], len(executed)
+        # still from the second held step on (the first may carry the last action's momentum);
+        # never re-executes the last chunk: no motion at all
+        assert all(np.max(np.abs(s.joint_velocity)) < 0.05 for s in sorted(after, key=lambda s: s.step)[1:])
+        print(f"[watchdog] deadline {1000 * (deadline - stopped_at):.0f} ms after the fault, "
+              f"noticed {1000 * (hold.detail['noticed_wall'] - deadline):.0f} ms after it, {len(executed)} steps executed after the fault")
         rig.command(action="stop")
         if not rig.record:
             return

@@ -44,7 +44,7 @@ def up(
     namespace: Annotated[Optional[str], typer.Option(help="Deployment namespace (default: a fresh one per run).")] = None,
     port: Annotated[int, typer.Option(help="Router port on 127.0.0.1 (0: any free port).")] = 0,
     only: Annotated[Optional[str], typer.Option(help="Comma-separated services to start (default: all).")] = None,
-    timeout: Annotated[float, typer.Option(help="Seconds to wait for every service to be alive.")] = 30.0,
+    timeout: Annotated[Optional[float], typer.Option(help="Seconds to wait for every service to be alive (default: $TOKENSTEER_STARTUP_TIMEOUT_S, else 300).")] = None,
     keyboard: Annotated[bool, typer.Option(help="Steer from this terminal: the intent service runs the keyboard plugin here.")] = False,
     secure: Annotated[bool, typer.Option(help="Secured profile: TLS, a login per service, deny-by-default ACL (docs/security.md).")] = False,
 ) -> None:
@@ -118,7 +118,7 @@ def down(timeout: Annotated[float, typer.Option(help="Seconds to wait for a clea
 @app.command()
 def restart(
     service: Annotated[str, typer.Argument(help="Service to restart (kinematics, intent, policy, sim) or `router`.")],
-    timeout: Annotated[float, typer.Option(help="Seconds to wait until it is alive again.")] = 120.0,
+    timeout: Annotated[Optional[float], typer.Option(help="Seconds to wait until it is alive again (default: the start deadline, $TOKENSTEER_STARTUP_TIMEOUT_S or 300, plus 30).")] = None,
 ) -> None:
     """Restart one service (or the router) of the deployment `tokensteer up` runs; the others keep running."""
     import zenoh
@@ -131,6 +131,10 @@ def restart(
         typer.echo("nothing is up", err=True)
         raise typer.Exit(1)
     state = RunState.load(_state_file())
+    if timeout is None:  # the launcher's own start deadline ends a restart that hangs; answer after it
+        from tokensteer_proto.settings import startup_timeout_s
+
+        timeout = startup_timeout_s() + 30
     command = LauncherCommand.now("cli", 1, action="restart", service=service)
     with zenoh.open(state.zenoh_settings().to_config()) as session:
         replies = list(session.get(Keys(state.namespace).launcher, payload=codec.encode(command), timeout=timeout))

@@ -226,8 +226,8 @@ def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dic
     policy_env, model_line = policy_environment()
     report(f"policy: {model_line}")
     # --fast: every service on the sim's clock and the sim in lockstep, so the fast episode is the 15 Hz one
-    launcher = Launcher(demo_definitions(options, policy_env), namespace=f"demo-{int(time.time())}", startup_timeout_s=120,
-                        report=report, sim_time=not options.real_time)
+    launcher = Launcher(demo_definitions(options, policy_env), namespace=f"demo-{int(time.time())}", report=report,
+                        sim_time=not options.real_time)
     try:
         launcher.start()
         with zenoh.open(launcher.client_settings().to_config()) as session:

@@ -32,6 +32,7 @@ from tokensteer_proto.errors import DecodeError
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import LauncherCommand, LauncherEvent
 from tokensteer_proto.settings import ZenohSettings
+from tokensteer_proto.settings import startup_timeout_s as default_startup_timeout_s
 
 from .definitions import ServiceDefinition
 from .secure import OPERATOR, Profile
@@ -114,7 +115,7 @@ class Launcher:
         *,
         namespace: str,
         router_listen: str = "tcp/127.0.0.1:0",
-        startup_timeout_s: float = 30.0,
+        startup_timeout_s: float | None = None,
         report: Callable[[str], None] = print,
         interactive: frozenset[str] = frozenset(),
         sim_time: bool = False,
@@ -129,7 +130,8 @@ class Launcher:
         as a real-time one: `TOKENSTEER_USE_SIM_TIME`, `TOKENSTEER_LOCKSTEP`)."""
         self.keys = Keys(namespace)
         self.router_listen = router_listen
-        self.startup_timeout_s = startup_timeout_s
+        self.startup_timeout_s = startup_timeout_s if startup_timeout_s is not None else default_startup_timeout_s()
+        """Per start and per restart (None: `TOKENSTEER_STARTUP_TIMEOUT_S`, default 300 s)."""
         self.report = report
         self.state_file = state_file
         """Where the RunState is written once everything is alive, and again after each restart."""

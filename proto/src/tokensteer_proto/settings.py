@@ -83,6 +83,22 @@ class ZenohSettings(BaseModel):
         return conf
 
 
+DEFAULT_STARTUP_TIMEOUT_S = 300.0
+"""How long a service may take to be alive. Generous on purpose: the policy imports torch and
+LeRobot (~15 s on an idle laptop, 150 s and more on a loaded 2-core box). Whoever waits also
+watches the process, so one that dies while starting is reported at once; only one that hangs
+while starting waits this long."""
+
+
+def startup_timeout_s() -> float:
+    """Seconds a service may take to come up: `TOKENSTEER_STARTUP_TIMEOUT_S`, else 300. Used by the
+    launcher (`tokensteer up`, restarts) and by the tests that start services themselves."""
+    value = float(os.environ.get("TOKENSTEER_STARTUP_TIMEOUT_S", DEFAULT_STARTUP_TIMEOUT_S))
+    if not value > 0:
+        raise ValueError(f"TOKENSTEER_STARTUP_TIMEOUT_S must be > 0, got {value}")
+    return value
+
+
 def _default_instance() -> str:
     host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())[:40] or "host"
     return f"{host}-{os.getpid()}"

@@ -5,7 +5,9 @@ Tests bind loopback only and get a fresh namespace each, so concurrent runs neve
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
 import time
 import uuid
 
@@ -35,7 +37,7 @@ from .messages import (
     SteeringTokens,
     UserGoal,
 )
-from .settings import ServiceSettings, ZenohSettings
+from .settings import ServiceSettings, ZenohSettings, startup_timeout_s
 
 
 def unique_namespace(prefix: str = "test") -> str:
@@ -135,10 +137,22 @@ def service_env(router: list[str], namespace: str, instance: str, **extra: str) 
     }
 
 
-def wait_alive(session, key: str, timeout_s: float = 30.0) -> None:
-    """Block until a liveliness token matching `key` exists on `session`."""
+LAG_S = float(os.environ.get("TOKENSTEER_TEST_LAG_S", 60))
+"""Extra seconds a test allows a process on a loaded machine for what takes a second on an idle one
+(an event, a clean exit after SIGTERM, a real-time stream): a deadline for a hang, not a timing check."""
+
+
+def wait_alive(session, key: str, timeout_s: float | None = None, proc: subprocess.Popen | None = None) -> None:
+    """Block until a liveliness token matching `key` exists on `session`.
+
+    `timeout_s` defaults to `startup_timeout_s()` (TOKENSTEER_STARTUP_TIMEOUT_S, else 300 s: long
+    enough for a loaded machine); with `proc`, a process that exits first ends the wait at once.
+    """
+    timeout_s = startup_timeout_s() if timeout_s is None else timeout_s
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"the process for {key} exited with code {proc.returncode} before it was alive")
         if any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
             return
         time.sleep(0.05)
