@@ -145,6 +145,23 @@ def test_a_sim_that_cannot_render_fails_the_launch_with_its_reason(tmp_path):
             up.proc.kill()
 
 
+def test_a_failed_start_leaves_nothing_running(tmp_path, monkeypatch):
+    """Found by the fault suite: a start that timed out left the router and every service running,
+    and the test process that caught the LaunchError could not exit."""
+    from tokensteer.launcher import Launcher, LaunchError
+    from tokensteer_proto.testing import unique_namespace
+
+    monkeypatch.setenv("TOKENSTEER_STATE_DIR", str(tmp_path))
+    monkeypatch.chdir(REPO)
+    launcher = Launcher(load_definitions(REPO / "tests/support/compose.echo.yaml"), namespace=unique_namespace("failstart"),
+                        startup_timeout_s=0.01, report=lambda line: None)
+    with pytest.raises(LaunchError, match="not alive after"):
+        launcher.start()
+    procs = [launcher._router, *launcher._procs.values()]
+    assert len(procs) == 2 and all(p is not None and p.poll() is not None for p in procs)
+    assert launcher._session is None and launcher.stop() == {"echo": launcher._procs["echo"].returncode}
+
+
 def test_restart_on_request_replaces_one_process_and_keeps_the_router(tmp_path):
     """`tokensteer restart <service>` asks the running launcher (over Zenoh) to restart one process."""
     up = Up(tmp_path, compose=REPO / "tests/support/compose.echo.yaml")

@@ -142,6 +142,7 @@ class Launcher:
         self._router: subprocess.Popen[str] | None = None
         self._procs: dict[str, subprocess.Popen[bytes]] = {}
         self._exited: set[str] = set()
+        self._stopped: dict[str, int | None] | None = None
         self._session: zenoh.Session | None = None
         self._alive_events: queue.Queue[tuple[str, bool]] = queue.Queue()
         self._liveliness: object | None = None
@@ -157,7 +158,16 @@ class Launcher:
 
     # ----- start ----------------------------------------------------------------------------
     def start(self) -> RunState:
-        """Start router and services; return once every service is alive. Raises LaunchError."""
+        """Start router and services; return once every service is alive. Raises LaunchError, and
+        then nothing it started is left running (a caller that only catches the error must not be
+        left with live processes and a Zenoh session that keep its interpreter from exiting)."""
+        try:
+            return self._start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def _start(self) -> RunState:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._start_router()
         self._session = zenoh.open(self.client_settings().to_config())
@@ -374,7 +384,10 @@ class Launcher:
 
     # ----- stop -----------------------------------------------------------------------------
     def stop(self, grace_s: float = 10.0) -> dict[str, int | None]:
-        """Terminate every service (then the router); return their exit codes."""
+        """Terminate every service (then the router); return their exit codes. Once: a second
+        call (after a failed start, say) returns the same codes."""
+        if self._stopped is not None:
+            return self._stopped
         for proc in self._procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -399,4 +412,5 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 self._router.kill()
                 self._router.wait()
+        self._stopped = codes
         return codes
