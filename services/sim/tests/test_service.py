@@ -139,6 +139,17 @@ def test_chunk_of_another_length_than_the_spec_is_refused(rig) -> None:
     assert all(s.holding and np.allclose(s.joint_velocity, 0, atol=1e-3) for s in client.states if s.step > 0)
 
 
+def test_a_bad_command_does_not_end_the_running_episode(rig) -> None:
+    """Found by the hostile-input suite: a start with an unknown task stopped the episode running."""
+    sim, policy, client = rig
+    started = client.command(action="start", task="block_bowl", seed=0, max_steps=100_000)
+    for bad in ({"action": "start", "task": "no_such_task"}, {"action": "start", "task": "block_bowl", "instruction": "juggle"},
+                {"action": "reset", "task": "no_such_task"}):
+        assert client.command(**bad).startswith("TaskError: ")
+    assert sim.episode is not None and sim.episode.episode_id == started.episode_id
+    assert not [e for e in client.events if e.kind == "stopped"]
+
+
 def test_bad_commands_are_typed_errors_and_nothing_starts(rig) -> None:
     sim, policy, client = rig
     assert "unknown task" in client.command(action="start", task="no_such_task")

@@ -119,7 +119,8 @@ class PolicyService(Service):
     def on_steering(self, msg: SteeringTokens) -> None:
         """Keep the newest tokens; refuse (and count) any from the future or with an overlong life."""
         if msg.stamp <= self._released_at:
-            return  # made before a release that already arrived
+            self.count("steering_before_release")  # made before a release that already arrived
+            return
         if msg.stamp > self.clock.now() + self.settings.clock_skew_s:  # the stamps are on the service clock
             self.count("steering_refused_future")
         elif msg.expires - msg.stamp > self.settings.steering_max_ttl_s:

@@ -33,6 +33,7 @@ from .gl import probe
 from .interrupt import SteeringWatch
 from .recorder import EpisodeRecorder, StepRecord, clean_incomplete
 from .settings import SimSettings
+from .tasks import make_task
 from .viewdata import ViewSource
 
 CONTROL_PERIOD = 1.0 / robot.CONTROL_HZ
@@ -132,11 +133,12 @@ class SimService(Service):
                 return self.message(EpisodeEvent, episode_id="none", kind="stopped", detail={"idle": True})
             return self._end("stopped", {"reason": "stop command"})
         # reset: end any episode and put the scene back to (task, seed) without running the loop
-        if self.episode is not None:
-            self._end("stopped", {"reason": "reset command"})
         task = cmd.task or (self.env.task.name if self.env else None)
         if task is None:
             raise EpisodeError("reset needs a task when no task has been loaded")
+        _check_task(task, cmd)  # a bad command changes nothing: refused before the episode ends
+        if self.episode is not None:
+            self._end("stopped", {"reason": "reset command"})
         env = self._env_for(task)
         env.reset(cmd.seed, cmd.instruction)
         self._publish_state(None)
@@ -173,9 +175,10 @@ class SimService(Service):
         return spec
 
     def _start(self, cmd: EpisodeCommand) -> EpisodeEvent:
+        _check_task(cmd.task, cmd)  # TaskError / SpecMismatchError before anything changes: a bad
+        spec = self._policy_spec()  # command must not end the episode that is running
         if self.episode is not None:
             self._end("stopped", {"reason": "a new episode was started"})
-        spec = self._policy_spec()
         width, height = self.settings.camera_size(spec)
         env = self._env_for(cmd.task, (width, height))
         env.reset(cmd.seed, cmd.instruction)  # TaskError (bad instruction) -> error reply, nothing starts
@@ -423,6 +426,11 @@ class SimService(Service):
         if images is not None:
             self.publish(self.keys.sim_cameras, self.message(
                 CameraFrames, episode_id=episode_id, step=env.step_count, exterior_image=images[0], wrist_image=images[1]))
+
+
+def _check_task(task: str, cmd: EpisodeCommand) -> None:
+    """Raise TaskError for an unknown task or an instruction it does not accept, touching no scene."""
+    make_task(task).choose_instruction(np.random.default_rng(cmd.seed), cmd.instruction)
 
 
 def main() -> int:

@@ -1,0 +1,268 @@
+"""The fault suite's deployment: the four real services as OS processes around the Python router,
+started and supervised by tokensteer's own Launcher (what `tokensteer up` runs), plus an observer
+Zenoh session that records what crosses the network.
+
+The intent service runs the scripted plugin in a loop (steer left for 1.5 s, rest 0.5 s, 50 Hz),
+the policy is the embedded one, and the sim runs at 15 Hz wall clock — the whole loop, as a
+user has it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from tokensteer.definitions import ServiceDefinition, load_definitions
+from tokensteer.launcher import Launcher
+from tokensteer_proto import codec
+from tokensteer_proto.errors import DecodeError
+from tokensteer_proto.keys import Keys
+from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent, Message, RobotState, ServiceHealth, SteeringTokens
+from tokensteer_proto.settings import ZenohSettings
+from tokensteer_proto.testing import LAG_S, unique_namespace
+
+REPO = Path(__file__).resolve().parents[2]
+PERIOD = 1.0 / 15.0
+CHUNK_TIMEOUT_S = float(os.environ.get("TOKENSTEER_FAULTS_CHUNK_TIMEOUT_S", 2.0))
+"""The sim's chunk deadline in the fault suite (the service's default is 0.5 s). Longer here so that
+the loop runs at all on a loaded 2-core machine, where one decode took 1-1.6 s: the faults are under
+test, not the decode time. The policy decodes a query that waited up to this long for its turn
+(its infer_max_wait_s, 0.3 s by default, would refuse nearly all of them there)."""
+STEERING_TTL_S = 0.3
+"""Kinematics' token time-to-live (its default)."""
+INTENT_HOLD_S = 1.0
+"""Kinematics drops an intent not refreshed for this long (its default)."""
+WAIT_S = LAG_S
+"""How long a test waits for something that takes a second on an idle machine (an event, steering
+coming back): a deadline for a hang, not a timing check."""
+
+OVERRIDES: dict[str, dict[str, str]] = {
+    "intent": {"TOKENSTEER_INTENT_PLUGINS": "scripted",
+               "TOKENSTEER_PLUGIN_OPTIONS": '{"scripted": {"script": "1.5 left, 0.5 rest", "loop": true, "rate_hz": 50}}'},
+    "sim": {"TOKENSTEER_REAL_TIME": "true", "TOKENSTEER_CHUNK_TIMEOUT_S": str(CHUNK_TIMEOUT_S),
+            "TOKENSTEER_POLICY_SPEC_TIMEOUT_S": "5"},
+    "policy": {"HF_HUB_OFFLINE": "1", "TOKENSTEER_INFER_MAX_WAIT_S": str(CHUNK_TIMEOUT_S)},
+    "kinematics": {},
+}
+
+
+def definitions(extra: dict[str, dict[str, str]] | None = None) -> list[ServiceDefinition]:
+    """compose.yaml's services with the fault suite's settings on top."""
+    out = []
+    for d in load_definitions(REPO / "compose.yaml"):
+        env = {**d.environment, **OVERRIDES.get(d.name, {}), **(extra or {}).get(d.name, {})}
+        out.append(ServiceDefinition(d.name, d.command, env))
+    return out
+
+
+class Recorder:
+    """Decodes everything one key carries into a list (Zenoh callbacks only append)."""
+
+    def __init__(self, session: zenoh.Session, key: str, model: type[Message]) -> None:
+        self.items: list[tuple[float, Message]] = []
+        self.rejected = 0
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                self.items.append((time.time(), codec.decode(sample.payload.to_bytes(), model)))
+            except DecodeError:
+                self.rejected += 1
+
+        self._sub = session.declare_subscriber(key, on_sample)
+
+    def since(self, t: float) -> list[Message]:
+        return [m for at, m in list(self.items) if at >= t]
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Deployment:
+    """A running deployment and what it said."""
+
+    def __init__(self, state_dir: Path, *, record: bool = False, extra: dict[str, dict[str, str]] | None = None) -> None:
+        self.lines: list[str] = []
+        os.environ["TOKENSTEER_STATE_DIR"] = str(state_dir)  # the launcher's log directory
+        self.record_root = state_dir / "episodes"
+        if record:  # the sim imports LeRobot's dataset writer: minutes more to start on a loaded machine
+            recording = {"TOKENSTEER_RECORD": "true", "TOKENSTEER_RECORD_ROOT": str(self.record_root)}
+            extra = {**(extra or {}), "sim": {**recording, **(extra or {}).get("sim", {})}}
+        self.launcher = Launcher(definitions(extra), namespace=unique_namespace("faults"), report=self._report)
+        self.keys: Keys = self.launcher.keys
+        self.launcher.start()
+        self._stop = threading.Event()
+        self._supervisor = threading.Thread(target=self.launcher.supervise, args=(self._stop,), daemon=True)
+        self._supervisor.start()
+        self.session = zenoh.open(ZenohSettings(mode="client", connect=self.launcher.router_endpoints).to_config())
+        self.states = Recorder(self.session, self.keys.robot_state, RobotState)
+        self.events = Recorder(self.session, self.keys.sim_events, EpisodeEvent)
+        self.traces = Recorder(self.session, self.keys.policy_trace, DecodeTrace)
+        self.tokens = Recorder(self.session, self.keys.steering_tokens, SteeringTokens)
+        self.health = Recorder(self.session, self.keys.health(), ServiceHealth)
+        self._recorders = [self.states, self.events, self.traces, self.tokens, self.health]
+
+    def _report(self, line: str) -> None:
+        self.lines.append(f"{time.time():.3f} {line}")
+
+    # ----- processes --------------------------------------------------------------------------
+    def pid(self, name: str) -> int:
+        return self.launcher._router.pid if name == "router" else self.launcher._procs[name].pid
+
+    def running(self, name: str) -> bool:
+        return self.launcher._procs[name].poll() is None
+
+    def restart(self, name: str):
+        """Restart through the launcher's request path (the one `tokensteer restart` uses); the
+        launcher's own start deadline bounds it."""
+        return self.launcher.request_restart(name).result(timeout=self.launcher.startup_timeout_s + 60)
+
+    def wait_line(self, pattern: str, after: float, timeout_s: float) -> float:
+        """When the launcher reported a line containing `pattern` (at or after `after`)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                at, text = line.split(" ", 1)
+                if float(at) >= after and pattern in text:
+                    return float(at)
+            time.sleep(0.05)
+        raise AssertionError(f"launcher never reported {pattern!r}; it said:\n" + "\n".join(self.lines))
+
+    # ----- episodes ---------------------------------------------------------------------------
+    def command(self, timeout_s: float = 60.0, **fields) -> EpisodeEvent:
+        cmd = EpisodeCommand.now("faults", int(time.time() * 1000), **fields)
+        replies = list(self.session.get(self.keys.sim_episode, payload=codec.encode(cmd), timeout=timeout_s))
+        assert replies, "the sim did not answer"
+        assert replies[0].ok is not None, replies[0].err.payload.to_string()
+        return codec.decode(replies[0].ok.payload.to_bytes(), EpisodeEvent)
+
+    def start_episode(self, seed: int = 0) -> EpisodeEvent:
+        """Start an episode and return once the arm executes the policy's chunks."""
+        started = self.command(action="start", task="block_bowl", seed=seed, max_steps=100_000)
+        self.wait_moving(started.episode_id)
+        return started
+
+    def wait_moving(self, episode_id: str) -> float:
+        """Until a step of `episode_id` executes a chunk's action (not a hold); its stamp."""
+        moving: list[float] = []
+        self.wait_for(lambda: moving.extend(s.stamp for s in self.states.since(0) if s.episode_id == episode_id and not s.holding)
+                      or moving, WAIT_S, f"{episode_id} never executed a chunk (see {self.launcher.log_dir}/sim.log)")
+        return max(moving)
+
+    def restore(self) -> None:
+        """Bring the deployment back after a test, whatever it did: thaw every process, restart
+        any that is gone, so that one failure does not fail the tests after it."""
+        for name in self.launcher._procs:
+            if self.running(name):
+                os.kill(self.pid(name), signal.SIGCONT)
+        for name in list(self.launcher._procs):
+            if not self.running(name):
+                self.lines.append(f"{time.time():.3f} [restore] restarting {name}")
+                self.restart(name)
+
+    def event(self, episode_id: str, kind: str, after: float, timeout_s: float) -> EpisodeEvent:
+        found: list[EpisodeEvent] = []
+        self.wait_for(lambda: found.extend(e for e in self.events.since(after) if e.episode_id == episode_id and e.kind == kind) or found,
+                      timeout_s, f"no {kind} event for {episode_id}: {[e.kind for e in self.events.since(after)]}")
+        return found[0]
+
+    def counters(self, service: str, after: float, timeout_s: float = WAIT_S) -> dict[str, int]:
+        """The counters of `service`'s first heartbeat sent after `after`."""
+        beats: list[ServiceHealth] = []
+        try:
+            self.wait_for(lambda: beats.extend(h for h in self.health.since(after) if h.service == service and h.stamp > after) or beats,
+                          timeout_s, f"no heartbeat from {service} (its stacks are in {self.launcher.log_dir}/{service}.log)")
+        except AssertionError:
+            if self.running(service):
+                os.kill(self.pid(service), signal.SIGUSR1)  # faulthandler: every thread's stack into its log
+            raise
+        return beats[0].counters
+
+    @staticmethod
+    def wait_for(cond: Callable[[], object], timeout_s: float, message: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if cond():
+                return
+            time.sleep(0.02)
+        raise AssertionError(message)
+
+    def close(self) -> dict[str, int | None]:
+        try:
+            self.command(action="stop", timeout_s=10)
+        except AssertionError:
+            pass
+        for r in self._recorders:
+            r.close()
+        self.session.close()
+        self._stop.set()
+        self._supervisor.join(timeout=30)
+        return self.launcher.stop()
+
+
+def _deployment(state_dir: Path, **options) -> Iterator[Deployment]:
+    previous = os.environ.get("TOKENSTEER_STATE_DIR")
+    d = Deployment(state_dir, **options)
+    try:
+        yield d
+    finally:
+        codes = d.close()
+        if previous is None:
+            os.environ.pop("TOKENSTEER_STATE_DIR", None)
+        else:
+            os.environ["TOKENSTEER_STATE_DIR"] = previous
+        print("launcher said:\n" + "\n".join(d.lines))
+        print("exit codes:", codes)
+
+
+@pytest.fixture(scope="session")
+def deployment(tmp_path_factory) -> Iterator[Deployment]:
+    """One deployment for the whole fault suite (starting torch, LeRobot and MuJoCo takes a while);
+    each test leaves it running, whatever it killed restarted."""
+    yield from _deployment(tmp_path_factory.mktemp("state"))
+
+
+@pytest.fixture(autouse=True)
+def _restored(request) -> Iterator[None]:
+    """After each test that used a deployment: everything thawed and running again."""
+    yield
+    for name in ("deployment", "recording_deployment"):
+        if name in request.fixturenames:
+            request.getfixturevalue(name).restore()
+
+
+@pytest.fixture(scope="module")
+def recording_deployment(tmp_path_factory) -> Iterator[Deployment]:
+    """The same with the sim recording every episode as a LeRobotDataset."""
+    yield from _deployment(tmp_path_factory.mktemp("state-rec"), record=True)
+
+
+class Measurements:
+    """What the fault tests measured, one row per fault: printed at the end of the session and,
+    with TOKENSTEER_FAULTS_REPORT=<file.json>, written there (the table in docs/faults.md)."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def add(self, fault: str, expected: str, **measured: object) -> None:
+        row = {"fault": fault, "expected": expected, **measured}
+        self.rows.append(row)
+        print(f"[faults] {row}")
+
+
+@pytest.fixture(scope="session")
+def measured() -> Iterator[Measurements]:
+    import json
+
+    m = Measurements()
+    yield m
+    out = os.environ.get("TOKENSTEER_FAULTS_REPORT")
+    if out:
+        previous = json.loads(Path(out).read_text()) if Path(out).is_file() else []
+        Path(out).write_text(json.dumps(previous + m.rows, indent=2))

@@ -1,0 +1,78 @@
+"""Load and soak: the whole loop at 15 Hz with intents at 50 Hz, measured.
+
+The CI variant runs 60 s of wall clock (the sim has no faster-than-real-time clock in the full
+loop yet); the long one is `slow`: `TOKENSTEER_SOAK_S=1800 ./run test tests/faults/test_soak.py -m slow -s`
+(30 min by default). Both report RSS drift per service, the control loop's period jitter (from
+the sim's RobotState stamps, one per control step), late and invalid chunks, holds, and every
+service's counters over the run. Asserted: nobody exits, the loop keeps running and steering;
+the numbers go to the report (timings are not asserted on a shared machine).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from tokensteer_proto.settings import startup_timeout_s
+
+from .conftest import PERIOD, Deployment, Measurements
+from .test_hostile_input import _rss_kib
+
+SERVICES = ("kinematics", "intent", "policy", "sim")
+LONG_S = int(os.environ.get("TOKENSTEER_SOAK_S", 1800))
+
+
+def _delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
+    return {k: v - before.get(k, 0) for k, v in sorted(after.items()) if v - before.get(k, 0)}
+
+
+@pytest.mark.parametrize("seconds", [pytest.param(30, id="ci", marks=[pytest.mark.slow, pytest.mark.timeout(startup_timeout_s() + 300)]),
+                                     pytest.param(LONG_S, marks=[pytest.mark.slow, pytest.mark.timeout(LONG_S + 600)], id="long")])
+def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds: int) -> None:
+    d = deployment
+    pids = {s: d.pid(s) for s in SERVICES}
+    t0 = time.time()
+    before = {s: d.counters(s, t0) for s in SERVICES}
+    rss0 = {s: _rss_kib(pids[s])[0] for s in SERVICES}
+    started = d.command(action="start", task="block_bowl", seed=31, max_steps=100_000)
+    episodes = [started.episode_id]
+    samples: list[tuple[float, dict[str, int]]] = []
+    end = t0 + seconds
+    while time.time() < end:
+        time.sleep(min(10.0, max(0.0, end - time.time())))
+        samples.append((time.time() - t0, {s: _rss_kib(pids[s])[0] for s in SERVICES}))
+        ended = [e for e in d.events.since(t0) if e.episode_id == episodes[-1] and e.kind in ("success", "timeout", "stopped")]
+        if ended:  # an episode that succeeded: start the next one
+            episodes.append(d.command(action="start", task="block_bowl", seed=31 + len(episodes), max_steps=100_000).episode_id)
+    d.command(action="stop")
+    t1 = time.time()
+    time.sleep(2.5)
+    after = {s: d.counters(s, time.time()) for s in SERVICES}
+    for s in SERVICES:
+        assert d.running(s) and d.pid(s) == pids[s], f"{s} exited during the soak"
+    states = sorted((m for m in d.states.since(t0) if m.episode_id in episodes and m.stamp <= t1), key=lambda m: (m.stamp))
+    stamps = np.array([m.stamp for m in states])
+    gaps = np.diff(stamps)
+    gaps = gaps[gaps < 2.0]  # not across an episode restart
+    steered = [tr for tr in d.traces.since(t0) if tr.window_width > 0]
+    # the loop keeps running: at least one step a second (15 on an idle machine; this is a check for a
+    # stall, the rates go to the report)
+    assert len(states) >= seconds, f"the loop stalled: {len(states)} steps in {seconds} s"
+    assert steered, "no steering during the soak"
+    jitter = np.abs(gaps - PERIOD) * 1000
+    sim = _delta(after["sim"], before["sim"])
+    rss1 = {s: _rss_kib(pids[s])[0] for s in SERVICES}
+    hours = (t1 - t0) / 3600
+    measured.add(f"soak {seconds} s: full loop at 15 Hz, intents at 50 Hz", "no exits; bounded RSS; loop on time",
+                 control_steps=len(states), steps_expected=round(seconds / PERIOD),
+                 period_ms_p50=round(float(np.percentile(gaps, 50)) * 1000, 1),
+                 jitter_ms_p99=round(float(np.percentile(jitter, 99)), 1), jitter_ms_max=round(float(jitter.max()), 1),
+                 chunks=sim.get("chunks", 0), late_chunks=sim.get("stale_chunks", 0), invalid_chunks=sim.get("invalid_chunks", 0),
+                 holds=sim.get("holds", 0), steered_decodes=len(steered), episodes=len(episodes),
+                 rss_mib={s: round(rss1[s] / 1024) for s in SERVICES},
+                 rss_drift_mib={s: round((rss1[s] - rss0[s]) / 1024, 1) for s in SERVICES},
+                 rss_drift_mib_per_h={s: round((rss1[s] - rss0[s]) / 1024 / hours, 1) for s in SERVICES},
+                 counters={s: _delta(after[s], before[s]) for s in SERVICES})
