@@ -45,17 +45,25 @@ class Grants:
 
 
 def grants(keys: Keys) -> dict[str, Grants]:
-    """Every user of a deployment and what it may do. Services get exactly the keys they use."""
+    """Every user of a deployment and what it may do. Services get exactly the keys they use
+    (on sim time, `use_sim_time`: each follower reads `keys.clock` and serves its own
+    `keys.clock_sync`, which the sim asks in lockstep)."""
+    def follower(name: str, g: Grants) -> Grants:
+        return Grants(g.publish, (*g.subscribe, keys.clock), (*g.serve, keys.clock_sync(name)), g.ask, g.watch_alive)
+
     return {
-        "kinematics": Grants(publish=(keys.steering_tokens, keys.steering_release), ask=(keys.policy_spec,),
-                             subscribe=(keys.intent_direction, keys.policy_spec, keys.robot_state)),
-        # the scripted oracle plugin reads the robot's state and the episode events
-        "intent": Grants(publish=(keys.intent_direction, keys.intent_raw()), subscribe=(keys.robot_state, keys.sim_events)),
-        "policy": Grants(publish=(keys.policy_spec, keys.policy_trace), serve=(keys.policy_spec, keys.policy_infer),
-                         subscribe=(keys.policy_control, keys.steering_tokens, keys.steering_release)),
-        # the sim watches the steering (its interrupt) and publishes the scene and cameras for viewers
-        "sim": Grants(publish=(keys.sim_events, keys.robot_state, keys.sim_scene, keys.sim_cameras), serve=(keys.sim_episode,),
-                      subscribe=(keys.steering_tokens, keys.steering_release), ask=(keys.policy_spec, keys.policy_infer)),
+        "kinematics": follower("kinematics", Grants(publish=(keys.steering_tokens, keys.steering_release), ask=(keys.policy_spec,),
+                                                    subscribe=(keys.intent_direction, keys.policy_spec, keys.robot_state))),
+        # the scripted plugins read the robot's state, the episode events and the simulated user's goal
+        "intent": follower("intent", Grants(publish=(keys.intent_direction, keys.intent_raw()),
+                                            subscribe=(keys.robot_state, keys.sim_events, keys.user_goal))),
+        "policy": follower("policy", Grants(publish=(keys.policy_spec, keys.policy_trace), serve=(keys.policy_spec, keys.policy_infer),
+                                            subscribe=(keys.policy_control, keys.steering_tokens, keys.steering_release))),
+        # the sim watches the steering (its interrupt), publishes the scene and cameras for viewers,
+        # its clock and the simulated user's goal, and asks the followers to catch up in lockstep
+        "sim": Grants(publish=(keys.sim_events, keys.robot_state, keys.sim_scene, keys.sim_cameras, keys.clock, keys.user_goal),
+                      serve=(keys.sim_episode,), subscribe=(keys.steering_tokens, keys.steering_release),
+                      ask=(keys.policy_spec, keys.policy_infer, keys.clock_sync())),
         OPERATOR: Grants(publish=(keys.policy_control,), subscribe=(f"{keys.prefix}/**",), serve=(keys.launcher,),
                          ask=(keys.sim_episode, keys.policy_spec, keys.launcher), watch_alive=True),
     }
