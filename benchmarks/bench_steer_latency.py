@@ -6,8 +6,9 @@ embedded policy; and the steering path against a raw Zenoh ping-pong measured in
 The deployment is `tokensteer steer`'s (router, intent with the keyboard plugin reading a FIFO,
 kinematics, the embedded policy, the sim at 15 Hz wall clock), without the view. Keys are
 written into the keyboard plugin's FIFO exactly as `tokensteer steer` forwards them: an arrow
-held for 1.2 s (auto-repeat every 33 ms), then space (release), then a pause of 0.7-1.5 s so
-presses fall at every phase of the chunk cycle. Directions alternate forward/back so the arm
+held for 1.2 s (auto-repeat every 33 ms; held on, up to 5 s, until a steered action has been
+executed, as a person holds a key until the arm moves), then space (release), then a pause of
+0.7-1.5 s so presses fall at every phase of the chunk cycle. Directions alternate forward/back so the arm
 stays in the workspace. Measured per press, all on this machine's wall clock:
 - key -> first steered action: the key's write into the FIFO -> the stamp of the first RobotState
   whose executed action came from a chunk steered in the pressed direction;
@@ -17,6 +18,12 @@ stays in the workspace. Measured per press, all on this machine's wall clock:
 - key -> tokens: the key's write -> the same arrival;
 - raw Zenoh round trip: 1 KiB bytes to an echo process and back through the same router, no
   codec, interleaved with the presses.
+Where the time goes (same clock, the senders' stamps): the steering path splits into the intent
+service (raw sample -> its DirectionIntent), kinematics (DirectionIntent -> the SteeringTokens'
+stamp, taken after they are computed: one hop, decoding, J+ and FAST encoding) and the last hop
+(tokens' stamp -> arrival here); key -> action splits into key -> tokens, the decode of the first
+steered chunk (its DecodeTrace) and the rest (the decode already in flight, rendering the
+observation, hops, the wait for the sim's next control step).
 """
 
 from __future__ import annotations
@@ -41,8 +48,8 @@ from tokensteer.launcher import Launcher, client_settings, state_dir
 from tokensteer.steer import KeyPipe, SteerOptions, steer_definitions
 from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import (DecodeTrace, EpisodeCommand, EpisodeEvent, PolicySpec, RawIntentSample, RobotState,
-                                      SteeringTokens)
+from tokensteer_proto.messages import (DecodeTrace, DirectionIntent, EpisodeCommand, EpisodeEvent, PolicySpec, RawIntentSample,
+                                      RobotState, SteeringTokens)
 
 ARROWS = {"forward": b"\x1b[A", "back": b"\x1b[B"}
 
@@ -65,12 +72,13 @@ class Probe:
         self.tokens: list[tuple[float, SteeringTokens]] = []
         self.raw: list[RawIntentSample] = []
         self.traces: list[DecodeTrace] = []
+        self.directions: list[DirectionIntent] = []
         self.ends: list[EpisodeEvent] = []
         self._q: queue.Queue[tuple[float, str, bytes]] = queue.Queue()
         self.pongs: queue.Queue[float] = queue.Queue()
         put = lambda s: self._q.put((time.time(), str(s.key_expr), s.payload.to_bytes()))  # noqa: E731
         self._subs = [z.declare_subscriber(k, put) for k in (keys.robot_state, keys.steering_tokens, keys.intent_raw("*"),
-                                                             keys.policy_trace, keys.sim_events)]
+                                                             keys.policy_trace, keys.sim_events, keys.intent_direction)]
         self._subs.append(z.declare_subscriber(keys.bench("pong"), lambda s: self.pongs.put(time.perf_counter())))
         self.ping = z.declare_publisher(keys.bench("ping"))
 
@@ -83,6 +91,8 @@ class Probe:
                 self.tokens.append((at, codec.decode(payload, SteeringTokens)))
             elif key == self.keys.policy_trace:
                 self.traces.append(codec.decode(payload, DecodeTrace))
+            elif key == self.keys.intent_direction:
+                self.directions.append(codec.decode(payload, DirectionIntent))
             elif key == self.keys.sim_events:
                 ev = codec.decode(payload, EpisodeEvent)
                 if ev.kind in ("success", "timeout", "stopped", "error"):
@@ -96,7 +106,12 @@ class Probe:
         return self.pongs.get(timeout=5.0) - t0
 
 
-def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_timeout_s: float) -> dict:
+def _ms(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else (b - a) * 1e3
+
+
+def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_timeout_s: float, hold_s: float = 1.2,
+            max_hold_s: float = 5.0) -> dict:
     options = SteerOptions(interrupt=interrupt, viewer="none", max_steps=100_000)
     namespace = f"bench-steer-{uuid.uuid4().hex[:8]}"
     run_dir = state_dir() / "runs" / namespace
@@ -143,23 +158,32 @@ def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_tim
                 time.sleep(rng.uniform(0.7, 1.5))
                 rtts += [probe.round_trip() for _ in range(5)]
                 key_at = time.time()
-                end = key_at + 1.2
-                while time.time() < end:  # held: first press, then the terminal's auto-repeat
+                steered = lambda: next((s.stamp for s in probe.states  # noqa: E731
+                                        if s.stamp >= key_at and s.steered and s.direction == direction), None)
+                # held (first press, then the terminal's auto-repeat) for `hold_s`, longer until the arm
+                # moves steered, as a person holds a key until it acts (at most `max_hold_s`)
+                while time.time() < key_at + hold_s or (steered() is None and time.time() < key_at + max_hold_s):
                     pipe.write(ARROWS[direction])
                     time.sleep(0.033)
+                    probe.pump()
                 pipe.write(b" ")
                 time.sleep(1.0)
                 probe.pump()
-                act = next((s.stamp for s in probe.states if s.stamp >= key_at and s.steered and s.direction == direction), None)
-                tok = next((at for at, t in probe.tokens if at >= key_at and t.direction == direction), None)
+                act = steered()
+                tok, made = next(((at, t.stamp) for at, t in probe.tokens if at >= key_at and t.direction == direction), (None, None))
                 raw = next((r.stamp for r in probe.raw if r.stamp >= key_at and r.direction == direction), None)
+                intent = next((d.stamp for d in probe.directions if d.stamp >= key_at and d.active and d.direction == direction), None)
+                first = next((t for t in probe.traces if t.stamp >= key_at and t.forced.sum() > 0 and act is not None
+                              and t.step <= next(s.step for s in probe.states if s.stamp == act)), None)
                 since = [st for st in probe.states if st.stamp >= key_at]
                 forced = [int(t.forced.sum()) for t in probe.traces if t.stamp >= key_at]
                 row = {"states": len(since), "steered_states": sum(st.steered for st in since),
                        "holding": sum(st.holding for st in since), "forced_per_chunk": forced,
                        "direction": direction, "key_to_action_ms": None if act is None else (act - key_at) * 1e3,
                        "key_to_tokens_ms": None if tok is None else (tok - key_at) * 1e3,
-                       "sample_to_tokens_ms": None if tok is None or raw is None else (tok - raw) * 1e3}
+                       "sample_to_tokens_ms": None if tok is None or raw is None else (tok - raw) * 1e3,
+                       "intent_ms": _ms(raw, intent), "kinematics_ms": _ms(intent, made), "last_hop_ms": _ms(made, tok),
+                       "steered_decode_ms": None if first is None else first.total_ms}
                 rows.append(row)
                 report(f"  interrupt={interrupt} press {i + 1}/{presses} {direction}: " +
                        ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items() if k != "direction"))
@@ -181,6 +205,12 @@ def percentiles(values: list[float | None]) -> dict:
         return {"n": 0}
     return {"n": int(len(v)), "missed": len(values) - int(len(v)), "p50": round(float(np.percentile(v, 50)), 2),
             "p95": round(float(np.percentile(v, 95)), 2), "min": round(float(v.min()), 2), "max": round(float(v.max()), 2)}
+
+
+def _ratio(pairs: list[tuple[float | None, float | None]]) -> float | None:
+    """Median of a/b over the presses that have both."""
+    v = [a / b for a, b in pairs if a is not None and b]
+    return round(float(np.median(v)), 2) if v else None
 
 
 def main() -> None:
@@ -209,6 +239,9 @@ def main() -> None:
             "key_to_tokens_ms": percentiles([r["key_to_tokens_ms"] for r in run["presses"]]),
             "sample_to_tokens_ms": path, "raw_zenoh_round_trip_ms": rtt,
             "policy_decode_ms": percentiles(run["decode_ms"]), "episodes": run["episodes"],
+            "path_stages_ms": {k: percentiles([r[k] for r in run["presses"]]) for k in ("intent_ms", "kinematics_ms", "last_hop_ms")},
+            "steered_chunk_decode_ms": percentiles([r["steered_decode_ms"] for r in run["presses"]]),
+            "key_to_action_over_decode": _ratio([(r["key_to_action_ms"], r["steered_decode_ms"]) for r in run["presses"]]),
             "steering_path_over_round_trip": round(path["p50"] / rtt["p50"], 1) if path.get("n") and rtt.get("n") else None,
             "presses": run["presses"]})
     a.out.parent.mkdir(parents=True, exist_ok=True)
@@ -217,7 +250,8 @@ def main() -> None:
         print(f"interrupt={r['interrupt']} (execute {r['execute_steps']} a chunk): key -> first steered action "
               f"{r['key_to_first_steered_action_ms']}; sample -> tokens {r['sample_to_tokens_ms']}; "
               f"raw round trip {r['raw_zenoh_round_trip_ms']}; path / round trip (p50) {r['steering_path_over_round_trip']}x; "
-              f"policy decode {r['policy_decode_ms']}")
+              f"policy decode {r['policy_decode_ms']}; path stages {r['path_stages_ms']}; "
+              f"key -> action / the steered chunk's decode (median) {r['key_to_action_over_decode']}")
     print(f"written to {a.out}")
 
 

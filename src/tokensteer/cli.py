@@ -187,6 +187,7 @@ def steer(
     grpc_port: Annotated[int, typer.Option(help="Port of rerun's gRPC proxy.")] = 9876,
     web_port: Annotated[int, typer.Option(help="Port of the web viewer.")] = 9090,
     out: Annotated[Path, typer.Option(help="Where the session summary and each episode's .rrd go.")] = Path("runs/steer"),
+    timeout: Annotated[float, typer.Option(help="Seconds to wait for every service to be alive.")] = 180.0,
 ) -> None:
     """Steer it yourself: services up, the live view, an episode started, this terminal as the keyboard."""
     from .steer import SteerOptions, format_summary, run_steer
@@ -198,7 +199,7 @@ def steer(
     on_stop_signals(stop.set)
     options = SteerOptions(task=task, seed=seed, magnitude=magnitude, window_width=window_width, window_start=window_start,
                            max_steps=max_steps, interrupt=interrupt, viewer=viewer, grpc_port=grpc_port, web_port=web_port,
-                           out_dir=out)
+                           out_dir=out, startup_timeout_s=timeout)
     try:
         summary = run_steer(options, stop)
     except (LaunchError, RuntimeError) as exc:  # a service that did not come up, a sim that refused to start

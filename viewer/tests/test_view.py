@@ -1,26 +1,42 @@
 """`tokensteer view` over real processes: a short steered episode is saved as an .rrd file, read
 back with rerun's own reader, and holds the camera images, the tool path, the intent arrow and
-the token stream."""
+the token stream; the served web viewer, opened in headless Chromium, shows the camera image."""
 
 from __future__ import annotations
 
 import collections
+import importlib.util
+import json
+import shutil
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 from tokensteer_proto import codec
-from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent
+from tokensteer_proto.messages import CameraFrames, EpisodeCommand, EpisodeEvent
 
 from tokensteer.demo import DemoOptions, demo_definitions
 from tokensteer.launcher import Launcher, client_settings
-from tokensteer_proto.testing import unique_namespace
+from tokensteer_proto.testing import free_port, unique_namespace
+
+# Deadlines catch hangs; on a loaded 2-core box five processes importing torch and rerun take minutes
+# to come up (a process that dies is seen at once), so they are generous.
+STARTUP_S, EPISODE_S, SCREENSHOT_S = 600.0, 300.0, 600.0
+STEPS = 120
+MATCH = 0.85
+"""camera_match above which the camera image is on the screen (a real rerun rendering scored 0.95-0.98, an
+empty viewer 0.45)."""
+"""Episode length: long enough for the arm to move even when each decode takes a second."""
+pytestmark = pytest.mark.timeout(1800)
+_spec = importlib.util.spec_from_file_location("cdp_screenshot", Path(__file__).parents[2] / "tests/support/cdp_screenshot.py")
+cdp = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(cdp)
 
 
 def read_rrd(path: Path) -> dict[str, list]:
@@ -44,52 +60,125 @@ def column(batches: list, suffix: str) -> list:
     return rows
 
 
-@pytest.fixture
-def deployment(tmp_path, monkeypatch):
-    """Router + sim + kinematics + intent (scripted: left for 1 s) + the tiny policy, as processes."""
-    monkeypatch.setenv("TOKENSTEER_STATE_DIR", str(tmp_path / "state"))
-    options = DemoOptions(direction="left", steer_s=1.0, max_steps=25, out_dir=tmp_path)
+@dataclass
+class Recorded:
+    episode_id: str
+    rrd: Path
+    view_log: Path
+    view_exit: int | None
+    screenshot: Path | None
+    """The served web viewer in headless Chromium (None without Chromium)."""
+    screenshot_error: str | None
+    frame: np.ndarray | None
+    """The newest exterior camera image the sim had published when the screenshot was taken."""
+
+
+def camera_match(png: bytes, frame: np.ndarray) -> float:
+    """How well some region of the screenshot matches the camera image, scaled as a viewer scales
+    it to fit its panel (best normalised cross-correlation over scales; 1 is a perfect match)."""
+    import cv2
+
+    shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    width = 480  # searched at a reduced size: cheap, and the image still has its structure there
+    shot = cv2.resize(shot, (width, round(width * shot.shape[0] / shot.shape[1])), interpolation=cv2.INTER_AREA)
+    template0 = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+    best, side = -1.0, 12.0
+    while side < min(shot.shape):  # displayed sizes 6 % apart
+        w, h = round(side), round(side * frame.shape[0] / frame.shape[1])
+        template = cv2.resize(template0, (w, h), interpolation=cv2.INTER_AREA)
+        best = max(best, float(cv2.matchTemplate(shot, template, cv2.TM_CCOEFF_NORMED).max()))
+        side *= 1.06
+    return best
+
+
+def _wait(condition, timeout_s: float, what: str, proc: subprocess.Popen | None = None, log: Path | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: the view exited ({proc.returncode}): {log.read_text()[-3000:] if log else ''}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout_s:.0f} s" + (f": {log.read_text()[-3000:]}" if log else ""))
+        time.sleep(0.2)
+
+
+def _logged(log: Path, msg: str, **fields: object) -> bool:
+    """Whether the view's JSON log has a line `msg` with these fields."""
+    for line in log.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            continue
+        if entry.get("msg") == msg and all(entry.get(k) == v for k, v in fields.items()):
+            return True
+    return False
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Recorded:
+    """Router + sim + kinematics + intent (scripted: left for 1 s) + the tiny policy as processes, and
+    `tokensteer view` serving the web viewer and saving .rrd files; one episode of STEPS steps (8 s) is
+    run; with Chromium, the served viewer is shot until it shows the newest camera image. Then the view
+    is stopped (the tests check it stopped cleanly) and the deployment with it."""
+    tmp = tmp_path_factory.mktemp("view")
+    options = DemoOptions(direction="left", steer_s=1.0, max_steps=STEPS, out_dir=tmp)
+    # a decode on a starved CPU can take a second: past the sim's 0.5 s chunk deadline the arm holds (as it
+    # should) and the path would not move, so the deadlines are raised for this test
     sim_env = {"TOKENSTEER_RECORD": "false", "TOKENSTEER_VIEW_HZ": "5", "TOKENSTEER_VIEW_SIZE": "48",
-               "TOKENSTEER_WIDTH": "32", "TOKENSTEER_HEIGHT": "32"}
+               "TOKENSTEER_WIDTH": "32", "TOKENSTEER_HEIGHT": "32", "TOKENSTEER_CHUNK_TIMEOUT_S": "3.0"}
     defs = [replace(d, environment={**d.environment, **sim_env}) if d.name == "sim" else d
-            for d in demo_definitions(options, {"TOKENSTEER_BACKEND": "tiny"})]
-    launcher = Launcher(defs, namespace=unique_namespace("view"), startup_timeout_s=180, report=lambda _: None)
-    try:
-        launcher.start()
-        yield launcher
-    finally:
-        launcher.stop()
+            for d in demo_definitions(options, {"TOKENSTEER_BACKEND": "tiny", "TOKENSTEER_INFER_MAX_WAIT_S": "2.0"})]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TOKENSTEER_STATE_DIR", str(tmp / "state"))
+        launcher = Launcher(defs, namespace=unique_namespace("view"), startup_timeout_s=STARTUP_S, report=lambda _: None)
+        view = None
+        try:
+            launcher.start()
+            save, log = tmp / "rrd", tmp / "view.log"
+            grpc, web = free_port(), free_port()
+            with open(log, "w") as out:
+                view = subprocess.Popen([sys.executable, "-m", "tokensteer", "view", "--connect", launcher.router_endpoints[0],
+                                         "--namespace", launcher.keys.namespace, "--viewer", "web", "--grpc-port", str(grpc),
+                                         "--web-port", str(web), "--save-dir", str(save)], stdout=out, stderr=subprocess.STDOUT)
+            frames: list[CameraFrames] = []
+            shot, shot_error = None, None
+            with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as session:
+                sub = session.declare_subscriber(launcher.keys.sim_cameras, lambda s: frames.append(
+                    codec.decode(s.payload.to_bytes(), CameraFrames)))
+                _wait(lambda: list(session.liveliness().get(launcher.keys.alive("view"), timeout=1.0)), STARTUP_S,
+                      "the view alive", view, log)
+                cmd = EpisodeCommand.now("test", 1, action="start", task="block_bowl", seed=1, max_steps=STEPS)
+                reply = next(iter(session.get(launcher.keys.sim_episode, payload=codec.encode(cmd), timeout=30)))
+                started = codec.decode(reply.ok.payload.to_bytes(), EpisodeEvent)
+                # the view says so once the episode's end is in its file (flushed)
+                _wait(lambda: _logged(log, "episode recorded", episode=started.episode_id), EPISODE_S, "the episode recorded",
+                      view, log)
+                if cdp.chromium_path() is not None:  # the viewer a person opens over SSH, in a real browser
+                    url = next(json.loads(l)["web"] for l in log.read_text().splitlines() if l.startswith("{") and '"web"' in l)
+                    shot = tmp / "view.png"
+                    try:
+                        cdp.screenshot(url, shot, wait_s=5.0, size=(1280, 800), timeout_s=SCREENSHOT_S,
+                                       until=lambda png: camera_match(png, frames[-1].exterior_image) > MATCH)
+                    except Exception as exc:  # reported by the screenshot's own test
+                        shot_error = f"{type(exc).__name__}: {exc}"
+                sub.undeclare()
+        finally:
+            if view is not None:
+                view.send_signal(signal.SIGTERM)
+                try:
+                    view.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    view.kill()
+                    view.wait()
+            launcher.stop()
+        files = sorted(save.glob("*.rrd"))
+        assert [f.stem for f in files] == [started.episode_id]
+        yield Recorded(started.episode_id, files[0], log, view.returncode, shot, shot_error,
+                       frames[-1].exterior_image if frames else None)
 
 
-def test_view_saves_what_an_episode_shows(deployment, tmp_path):
-    save = tmp_path / "rrd"
-    view = subprocess.Popen([sys.executable, "-m", "tokensteer", "view", "--connect", deployment.router_endpoints[0],
-                             "--namespace", deployment.keys.namespace, "--viewer", "none", "--save-dir", str(save)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        with zenoh.open(client_settings(deployment.router_endpoints).to_config()) as session:
-            deadline = time.monotonic() + 60
-            while not list(session.liveliness().get(deployment.keys.alive("view"), timeout=1.0)):
-                assert view.poll() is None and time.monotonic() < deadline, view.stdout.read()
-            events = []
-            sub = session.declare_subscriber(deployment.keys.sim_events, lambda s: events.append(
-                codec.decode(s.payload.to_bytes(), EpisodeEvent)))
-            cmd = EpisodeCommand.now("test", 1, action="start", task="block_bowl", seed=1, max_steps=25)
-            reply = next(iter(session.get(deployment.keys.sim_episode, payload=codec.encode(cmd), timeout=30)))
-            started = codec.decode(reply.ok.payload.to_bytes(), EpisodeEvent)
-            deadline = time.monotonic() + 90
-            while not any(e.kind == "timeout" or e.kind == "success" for e in events) and time.monotonic() < deadline:
-                time.sleep(0.1)
-            sub.undeclare()
-        assert any(e.kind in ("timeout", "success") for e in events), [e.kind for e in events]
-        time.sleep(1.0)  # the last trace is published on the policy's next tick
-    finally:
-        view.send_signal(signal.SIGTERM)
-        out, _ = view.communicate(timeout=30)
-    assert view.returncode == 0, out[-3000:]
-    files = sorted(save.glob("*.rrd"))
-    assert [f.stem for f in files] == [started.episode_id]
-    got = read_rrd(files[0])
+def test_view_saves_what_an_episode_shows(recorded):
+    assert recorded.view_exit == 0, recorded.view_log.read_text()[-3000:]
+    got = read_rrd(recorded.rrd)
 
     # both cameras: several frames of the size the sim was asked to publish, with a picture in them
     formats = column(got["/cameras/exterior"], "format")
@@ -125,3 +214,12 @@ def test_view_saves_what_an_episode_shows(deployment, tmp_path):
     assert column(got["/world/objects/box"], "half_sizes") and column(got["/world/robot"], "strips")
     texts = [t[0] for t in column(got["/events"], "text")]
     assert texts[0].startswith("started") and any(t.startswith(("timeout", "success")) for t in texts)
+
+
+def test_web_viewer_shows_the_camera_image(recorded):
+    if recorded.screenshot is None:
+        pytest.skip("needs headless Chromium (Debian package `chromium`; `./run test` installs it)")
+    assert recorded.screenshot_error is None, recorded.screenshot_error
+    png = recorded.screenshot.read_bytes()
+    score = camera_match(png, recorded.frame)
+    assert score > MATCH, f"the exterior camera image is not in the screenshot (best match {score:.2f}): {recorded.screenshot}"

@@ -14,7 +14,7 @@ import re
 import rerun as rr
 from tokensteer_proto.messages import (CameraFrames, DecodeTrace, DirectionIntent, EpisodeEvent, Message, RobotState,
                                       SceneState)
-from tokensteer_proto.runtime import Service
+from tokensteer_proto.runtime import Inbox, Service
 
 from .episode import EpisodeRecording, warm_up
 from .hub import ViewerHub
@@ -35,6 +35,7 @@ class ViewService(Service):
         self._past: set[str] = set()
         self.saved: list[str] = []
         """Paths of the .rrd files written so far."""
+        self._events: Inbox[EpisodeEvent] | None = None
 
     # ----- lifecycle ------------------------------------------------------------------------
     def setup(self) -> None:
@@ -52,12 +53,15 @@ class ViewService(Service):
         # the path, the token stream and the events are kept whole (FIFO); images and the scene: newest wins
         self.subscribe(k.robot_state, RobotState, self.on_state, fifo=True)
         self.subscribe(k.policy_trace, DecodeTrace, self.on_trace, fifo=True)
-        self.subscribe(k.sim_events, EpisodeEvent, self.on_event, fifo=True)
+        self._events = self.subscribe(k.sim_events, EpisodeEvent, self.on_event, fifo=True)
         self.subscribe(k.intent_direction, DirectionIntent, self.on_intent, fifo=True)
         self.subscribe(k.sim_scene, SceneState, self.on_scene)
         self.subscribe(k.sim_cameras, CameraFrames, self.on_cameras)
 
     def teardown(self) -> None:
+        if self._events is not None:  # events that arrived before the stop (an episode's end) still go in
+            for msg in self._events.drain():
+                self.on_event(msg)
         self._close_current()
         if self.hub is not None:
             self.hub.close()
@@ -107,6 +111,8 @@ class ViewService(Service):
             rec.event(msg)
             if msg.kind in _ENDS:
                 rec.rec.flush(timeout_sec=5.0)  # the episode's file is complete once it has ended
+                self.log.info("episode recorded", extra={"episode": msg.episode_id, "result": msg.kind,
+                                                         "file": self.saved[-1] if self.settings.save_dir else None})
 
     def on_state(self, msg: RobotState) -> None:
         if (rec := self._ours(msg)) is not None:
