@@ -111,7 +111,7 @@ def _ms(a: float | None, b: float | None) -> float | None:
 
 
 def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_timeout_s: float, hold_s: float = 1.2,
-            max_hold_s: float = 5.0) -> dict:
+            max_hold_s: float = 5.0, startup_timeout_s: float = 900.0) -> dict:
     options = SteerOptions(interrupt=interrupt, viewer="none", max_steps=100_000)
     namespace = f"bench-steer-{uuid.uuid4().hex[:8]}"
     run_dir = state_dir() / "runs" / namespace
@@ -124,7 +124,7 @@ def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_tim
              "policy": {"TOKENSTEER_INFER_MAX_WAIT_S": str(chunk_timeout_s * 0.6)}}
     defs = [replace(d, environment={**d.environment, **extra.get(d.name, {})})
             for d in steer_definitions(options, pipe.path, policy_env, run_dir) if d.name != "view"]
-    launcher = Launcher(defs, namespace=namespace, startup_timeout_s=300, report=lambda line: None)
+    launcher = Launcher(defs, namespace=namespace, startup_timeout_s=startup_timeout_s, report=lambda line: None)
     echo_proc = None
     try:
         launcher.start()
@@ -219,13 +219,24 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-timeout", type=float, default=2.0, help="The sim's chunk deadline (s).")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/steer_latency.json"))
+    ap.add_argument("--startup-timeout", type=float, default=900.0, help="Seconds for the services to come up (a loaded box is slow).")
+    ap.add_argument("--together", action="store_true",
+                    help="Run the interrupt-on and -off deployments at the same time (same load for both; half the wall time).")
     ap.add_argument("--echo", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.echo:
         echo(*a.echo)
         return
-    rng = random.Random(a.seed)
-    runs = [measure(interrupt, a.presses, rng, print, a.chunk_timeout) for interrupt in (True, False)]
+    def one(interrupt: bool) -> dict:
+        return measure(interrupt, a.presses, random.Random(a.seed), print, a.chunk_timeout, startup_timeout_s=a.startup_timeout)
+
+    if a.together:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(2) as pool:
+            runs = list(pool.map(one, (True, False)))
+    else:
+        runs = [one(interrupt) for interrupt in (True, False)]
     import os
 
     result = {"machine": f"this 2-core CPU box, shared load (load average at the end {os.getloadavg()[0]:.1f})",
