@@ -115,12 +115,12 @@ def _logged(log: Path, msg: str, **fields: object) -> bool:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> Recorded:
-    """Router + sim + kinematics + intent (scripted: left for 1 s) + the tiny policy as processes, and
+    """Router + sim + kinematics + intent (scripted: left for 3 s) + the tiny policy as processes, and
     `tokensteer view` serving the web viewer and saving .rrd files; one episode of STEPS steps (8 s) is
     run; with Chromium, the served viewer is shot until it shows the newest camera image. Then the view
     is stopped (the tests check it stopped cleanly) and the deployment with it."""
     tmp = tmp_path_factory.mktemp("view")
-    options = DemoOptions(direction="left", steer_s=1.0, max_steps=STEPS, out_dir=tmp)
+    options = DemoOptions(direction="left", steer_s=3.0, max_steps=STEPS, out_dir=tmp)  # 3 s: several chunks even at 1 s a decode
     # a decode on a starved CPU can take a second: past the sim's 0.5 s chunk deadline the arm holds (as it
     # should) and the path would not move, so the deadlines are raised for this test
     sim_env = {"TOKENSTEER_RECORD": "false", "TOKENSTEER_VIEW_HZ": "5", "TOKENSTEER_VIEW_SIZE": "48",
