@@ -144,8 +144,10 @@ def test_only_each_episodes_first_chunks_are_sampled(engine):
 def test_the_steering_rule_is_chosen_per_request_and_recorded_in_the_trace(engine, fast_tok):
     from tokensteer_proto.messages import SteeringRule
 
-    svc = PolicyService(settings(steering_rule=SteeringRule(kind="soft", beta=2.0)), engine)
-    svc.on_steering(tokens(fast_tok, ttl=600.0))  # fresh through three decodes, however slow the machine
+    # tokens fresh through three decodes, however slow the machine (60 s: the longest life the
+    # policy can be told to accept; by default it refuses tokens valid for more than 5 s)
+    svc = PolicyService(settings(steering_rule=SteeringRule(kind="soft", beta=2.0), steering_max_ttl_s=60.0), engine)
+    svc.on_steering(tokens(fast_tok, ttl=60.0))
     obs = make_obs(0, episode_id="ep")
     chunk = svc.on_infer(obs)
     r = svc._traces[-1][1]
