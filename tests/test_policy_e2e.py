@@ -32,7 +32,9 @@ def policy(router, namespace, tmp_path):
                                             TOKENSTEER_MAX_LEN="120",
                                             # the steering rules are under test, not timing: a query the
                                             # starved process reaches late is still decoded, not StaleError
-                                            TOKENSTEER_INFER_MAX_WAIT_S="60"))
+                                            TOKENSTEER_INFER_MAX_WAIT_S="60",
+                                            # the rule decodes below send tokens valid for 60 s
+                                            TOKENSTEER_STEERING_MAX_TTL_S="60"))
     keys = Keys(namespace)
     try:
         with zenoh.open(ZenohSettings(mode="client", connect=router).to_config()) as session:
