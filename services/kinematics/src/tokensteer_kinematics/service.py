@@ -129,7 +129,7 @@ class KinematicsService(Service):
             self._intent = None
             return
         try:
-            age = time.time() - intent.stamp
+            age = self.clock.now() - intent.stamp  # stamps are on the service clock: sim time in lockstep
             if abs(age) > self.settings.intent_max_age_s:
                 raise StaleError(f"intent stamped {age:+.3f} s ago (limit ±{self.settings.intent_max_age_s} s)")
             resolve_direction(intent.direction, intent.vector)
