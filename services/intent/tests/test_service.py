@@ -259,10 +259,13 @@ def test_on_sim_time_a_clock_sync_answers_once_the_episode_user_has_acted():
 
             sync(0.5, 0)
             assert not any(m.active for _, m in list(listener.directions.queue))
+            received = svc.counters.snapshot().get("in", 0)
             listener.session.put(svc.keys.sim_events, codec.encode(EpisodeEvent(
                 stamp=1.0, seq=1, sender="sim.t", episode_id="ep-1", kind="started",
                 detail={"user": "script", "script": "1.0 left", "magnitude": 0.8})))
-            time.sleep(0.2)
+            deadline = time.monotonic() + 60  # the event in the service's inbox, however loaded the box
+            while svc.counters.snapshot().get("in", 0) <= received and time.monotonic() < deadline:
+                time.sleep(0.01)
             sync(1.0, 0)  # the episode starts: the press is out before the reply
             active = [m for _, m in list(listener.directions.queue) if m.active]
             assert active and active[0].direction == "left" and active[0].magnitude == 0.8
