@@ -99,6 +99,31 @@ def test_approach_push_moves_the_tool_toward_the_experts_block():
         CollectConfig(root="unused", push_speed=(0.5, 0.1))
 
 
+def test_a_descending_push_descends_toward_the_block_and_levels_off_at_the_floor():
+    """Real physics: a push with descent 1 goes down as fast as it goes across, until PUSH_FLOOR_Z."""
+    from tokensteer.embedded.collect import PUSH_FLOOR_Z, CollectConfig, _approach_push, _chosen_block
+    from tokensteer_sim.env import SimEnv
+
+    cfg = CollectConfig(root="unused", push_prob=1.0, push_speed=(0.3, 0.3), push_s=(0.4, 0.4), push_descent=(1.0, 1.0))
+    with SimEnv("block_bowl", render=False) as env:
+        env.reset(5)
+        block = _chosen_block(env)
+        push = _approach_push(env, block, np.random.default_rng(0), cfg)
+        assert push.descent == 1.0
+        start = env.physics.tool_pos
+        to_block = env.physics.data.body(block).xpos[:2] - start[:2]
+        for _ in range(push.steps):
+            env.step(np.r_[push(), 0.0])
+        moved = env.physics.tool_pos - start
+        cos = moved[:2] @ to_block / (np.linalg.norm(moved[:2]) * np.linalg.norm(to_block))
+        assert cos > 0.95 and 0.7 < -moved[2] / np.linalg.norm(moved[:2]) < 1.3
+        for _ in range(60):  # far longer than the descent to the floor takes
+            env.step(np.r_[push(), 0.0])
+        assert PUSH_FLOOR_Z - 0.03 < env.physics.tool_pos[2] < PUSH_FLOOR_Z + 0.03
+    with pytest.raises(ValueError):
+        CollectConfig(root="unused", push_descent=(1.0, 0.5))
+
+
 def test_expert_demonstrations_approach_level_first():
     """The expert's first third of a second toward any block is a level transit (what a steering chunk looks like)."""
     from tokensteer.embedded.diagnose import expert_first_chunk

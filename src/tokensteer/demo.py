@@ -175,12 +175,12 @@ def save_plot(result: DemoResult, options: DemoOptions, path: Path) -> None:
 
     xy = np.array([s.ee_position[:2] for s in result.states]) if result.states else np.zeros((0, 2))
     fig, ax = plt.subplots(figsize=(5, 5))
-    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, BOWL_RADIUS, DIRECTIONS, RING
+    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, BOWL_RADIUS, DIRECTIONS, nominal_block_xy
 
     bowl = BOWL_CENTRE  # nominal block_bowl layout (the task jitters it by ±2 cm)
     ax.add_patch(plt.Circle(bowl[::-1] * [-1, 1], BOWL_RADIUS, fill=False, color="navy", label="bowl (nominal)"))
-    for name, (dx, dy) in DIRECTIONS.items():
-        p = bowl + RING * np.array([dx, dy])
+    for name in DIRECTIONS:
+        p = nominal_block_xy(name)
         ax.scatter(-p[1], p[0], marker="s", s=120, color="tab:orange" if name == options.direction else "grey")
         ax.annotate(name, (-p[1], p[0]), textcoords="offset points", xytext=(6, 6))
     if len(xy):

@@ -82,9 +82,10 @@ def test_pick_path_efficiency_is_measured_from_the_start_to_the_lift() -> None:
         assert info["pick_path_efficiency"] > info["path_efficiency"]  # the whole episode also carries to the bowl
 
 
-def test_the_bowl_is_directly_under_the_gripper_and_the_blocks_equally_far() -> None:
-    """The paper's injection-window layout: steering 'left' points straight at the left block."""
-    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, RING
+def test_the_bowl_is_directly_under_the_gripper_and_each_block_where_its_direction_points() -> None:
+    """The paper's injection-window layout: steering 'left' points straight at the left block, at
+    its ring distance (20 cm; 15 cm back, the arm's reach near its base)."""
+    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, DIRECTIONS, RING
 
     with SimEnv("block_bowl", render=False) as env:
         env.reset(0)
@@ -92,7 +93,8 @@ def test_the_bowl_is_directly_under_the_gripper_and_the_blocks_equally_far() -> 
         assert np.linalg.norm(tool - BOWL_CENTRE) < 0.005
         for direction, block in env.task.block_in.items():
             d = env.physics.data.body(block).xpos[:2] - tool
-            assert abs(np.linalg.norm(d) - RING) < 0.04, direction
+            assert abs(np.linalg.norm(d) - RING[direction]) < 0.04, direction
+            assert np.dot(d / np.linalg.norm(d), DIRECTIONS[direction]) > 0.98, direction
 
 
 def test_language_hint_steers_only_while_the_tool_heads_to_a_wrong_block() -> None:

@@ -60,6 +60,10 @@ class CollectConfig:
     """Uniform range of the push's tool speed (m/s)."""
     push_s: tuple[float, float] = (0.2, 1.1)
     """Uniform range of the push's duration (s)."""
+    push_descent: tuple[float, float] = (0.0, 0.0)
+    """Uniform range of the push's descent speed as a fraction of its horizontal speed. A steered
+    second descends as the policy completes the chunk (17.5 cm forward, 23 cm down, run 7), so
+    pushed states that descend too teach what to do from there; 0 keeps pushes level."""
     max_steps: int | None = None
     """Step limit of an episode (default: the task's own)."""
     workers: int = 1
@@ -84,7 +88,7 @@ class CollectConfig:
             raise ValueError("shard_episodes must be >= 1")
         if not 0 <= self.push_prob <= 1:
             raise ValueError("push_prob must be within [0, 1]")
-        for lo, hi in (self.push_speed, self.push_s):
+        for lo, hi in (self.push_speed, self.push_s, self.push_descent):
             if not 0 <= lo <= hi:
                 raise ValueError("push ranges must be (low, high) with 0 <= low <= high")
 
@@ -176,9 +180,14 @@ def _chosen_block(env) -> str | None:
     return task.random_block(env.rng) if hasattr(task, "random_block") else getattr(task, "target", None)
 
 
+PUSH_FLOOR_Z = 0.10
+"""A descending push levels off at this tool height (m), clear of the blocks and the bowl rim."""
+
+
 @dataclass
-class LevelPush:
-    """A level tool velocity along `direction` (x-y, unit) for `steps` steps, orientation held."""
+class ApproachPush:
+    """A tool velocity toward a block for `steps` steps, orientation held: `direction` horizontally
+    (x-y, unit) at `speed`, descending at `descent` x `speed` until PUSH_FLOOR_Z."""
 
     env: object
     direction: np.ndarray
@@ -187,31 +196,37 @@ class LevelPush:
     rotation: np.ndarray
     controller: object
     """A `tokensteer_sim.experts.CartesianController`."""
+    descent: float = 0.0
 
     @classmethod
-    def toward(cls, env, block: str, speed: float, steps: int) -> "LevelPush":
+    def toward(cls, env, block: str, speed: float, steps: int, descent: float = 0.0) -> "ApproachPush":
         """A push from the tool's current position toward `block`'s x-y."""
         from tokensteer_sim.experts import CartesianController
 
         to_block = env.physics.data.body(block).xpos[:2] - env.physics.tool_pos[:2]
         direction = to_block / max(np.linalg.norm(to_block), 1e-9)
-        return cls(env, direction, speed, steps, env.physics.tool_mat.copy(), CartesianController())
+        return cls(env, direction, speed, steps, env.physics.tool_mat.copy(), CartesianController(), descent)
 
     def __call__(self) -> np.ndarray:
         physics = self.env.physics
-        goal = physics.tool_pos + 10.0 * np.array([*self.direction, 0.0])  # far away: the speed cap sets v
-        return self.controller.joint_velocity(physics, goal, self.rotation, self.speed)
+        down = self.descent if physics.tool_pos[2] > PUSH_FLOOR_Z else 0.0
+        velocity = np.array([*self.direction, -down])
+        goal = physics.tool_pos + 10.0 * velocity / np.linalg.norm(velocity)  # far away: the speed cap sets v
+        return self.controller.joint_velocity(physics, goal, self.rotation, self.speed * np.linalg.norm(velocity))
 
     def describe(self) -> dict:
-        return {"direction": [round(float(x), 3) for x in self.direction], "speed": round(self.speed, 3), "steps": self.steps}
+        return {"direction": [round(float(x), 3) for x in self.direction], "speed": round(self.speed, 3), "steps": self.steps,
+                "descent": round(self.descent, 3)}
 
 
-def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> LevelPush | None:
+def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> ApproachPush | None:
     if block is None or rng.random() >= cfg.push_prob:
         return None
     speed = float(rng.uniform(*cfg.push_speed))
     steps = int(round(rng.uniform(*cfg.push_s) * FPS))
-    return LevelPush.toward(env, block, speed, steps)
+    # Drawn last, so level-push datasets recorded before this option are reproduced seed for seed.
+    descent = float(rng.uniform(*cfg.push_descent)) if cfg.push_descent != (0.0, 0.0) else 0.0
+    return ApproachPush.toward(env, block, speed, steps, descent)
 
 
 def features(size: int) -> dict:

@@ -27,7 +27,7 @@ import numpy as np
 
 from tokensteer_proto.robot import CONTROL_HZ
 
-from .collect import LevelPush
+from .collect import ApproachPush
 from .evaluate import EvalConfig, Runner
 
 COUPLING_SEED_BASE = 20_000
@@ -135,7 +135,7 @@ def commitment_trial(runner: Runner, cfg: DiagnoseConfig, seed: int, direction: 
     def displace(env):
         block = env.task.block_in[direction]
         start = env.physics.tool_pos[:2].copy()
-        push = LevelPush.toward(env, block, cfg.push_speed, steps=int(3 * CONTROL_HZ))
+        push = ApproachPush.toward(env, block, cfg.push_speed, steps=int(3 * CONTROL_HZ))
         frame = env.frame()
         for _ in range(push.steps):
             if np.linalg.norm(env.physics.tool_pos[:2] - start) >= distance:

@@ -51,14 +51,13 @@ def _by_direction(rs: list[dict[str, Any]]) -> str:
 
 
 def _draw_layout(ax: Any, highlight: str | None = None) -> None:
-    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, BOWL_RADIUS, RING
-    from tokensteer_sim.tasks.blocks import DIRECTIONS as OFFSETS
+    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, BOWL_RADIUS, DIRECTIONS, nominal_block_xy
 
     import matplotlib.pyplot as plt
 
     ax.add_patch(plt.Circle((-BOWL_CENTRE[1], BOWL_CENTRE[0]), BOWL_RADIUS, fill=False, color="navy"))
-    for name, (dx, dy) in OFFSETS.items():
-        p = BOWL_CENTRE + RING * np.array([dx, dy])
+    for name in DIRECTIONS:
+        p = nominal_block_xy(name)
         ax.scatter(-p[1], p[0], marker="s", s=60, color="tab:orange" if name == highlight else "grey", zorder=3)
     ax.set_aspect("equal")
     ax.set_xlim(-0.3, 0.3)

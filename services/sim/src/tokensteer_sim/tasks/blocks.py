@@ -22,9 +22,17 @@ BOWL_RADIUS, BOWL_HEIGHT = 0.07, 0.05
 BOWL_CENTRE = np.array([0.449, 0.0])
 """Directly under the tool at HOME_Q (the paper's layout), so the four blocks are equally far from
 the start and a steering direction points straight at its block."""
-RING = 0.15
 DIRECTIONS = {name: DIRECTION_VECTORS[name][:2] for name in ("forward", "back", "left", "right")}
 """Where each block stands from the bowl, horizontally (the steering directions' x-y)."""
+RING = {"forward": 0.20, "back": 0.15, "left": 0.20, "right": 0.20}
+"""Each block's distance from the bowl centre (m). One steered second (w = 2, 1 m/s) carries the
+tool ~18 cm, so blocks 20 cm out are reached, not overshot; the back block stays at 15 cm because
+the expert cannot grasp closer than ~0.29 m to the robot base (x <= 0.27 failed)."""
+
+
+def nominal_block_xy(direction: str) -> np.ndarray:
+    """Where the `direction` block stands before the per-episode jitter (x-y, m)."""
+    return BOWL_CENTRE + RING[direction] * DIRECTIONS[direction]
 HEADING_STEPS = 5
 """The simulated user judges where the tool is heading from its last third of a second."""
 NEAR = 0.03
@@ -95,7 +103,7 @@ class _BlockTask(Task):
         for name, direction in zip(order, DIRECTIONS):
             dx, dy = DIRECTIONS[direction]
             half = self.blocks[name][0]
-            xy = centre + RING * np.array([dx, dy]) + rng.uniform(-0.01, 0.01, 2)
+            xy = centre + RING[direction] * np.array([dx, dy]) + rng.uniform(-0.01, 0.01, 2)
             # Bars lie tangentially so the ring stays clear of the bowl.
             yaw = (np.pi / 2 if dx else 0.0) if half != CUBE else 0.0
             self.set_free_pose(physics, name, [*xy, half[2] + 0.001], yaw + rng.uniform(-0.25, 0.25))
