@@ -62,6 +62,30 @@ def test_settled_means_every_clock_user_sleeps_past_the_instant():
     assert not clock.settled([thread], 1.6)
 
 
+def test_wake_ends_a_sleep_early_and_unsettles_the_thread_until_it_sleeps_again():
+    clock, again = SimClock(2.0), threading.Event()
+    returned = []
+
+    def plugin():
+        returned.append((clock.sleep(5.0), clock.now()))  # would wake at 7.0
+        again.wait(5.0)
+        clock.sleep(5.0)
+
+    thread = threading.Thread(target=plugin, daemon=True)
+    assert not clock.wake(thread)  # not started, not sleeping: nothing to do
+    thread.start()
+    assert clock.wait_settled([thread], 2.0, 2.0)
+    assert clock.wake(thread)
+    assert not clock.settled([thread], 2.0)  # woken: it may still act at 2.0
+    deadline = time.monotonic() + 2.0
+    while not returned and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert returned == [(True, 2.0)]  # returned at once, time unchanged
+    assert not clock.settled([thread], 2.0)
+    again.set()
+    assert clock.wait_settled([thread], 2.0, 2.0)  # asleep again, until 7.0
+
+
 def test_ages_follow_the_clock():
     sim = SimClock(10.0)
     assert sim.age(stamp=9.5, received=0.0) == pytest.approx(0.5)  # from the stamp: arrival is no measure

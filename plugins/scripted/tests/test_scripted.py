@@ -33,20 +33,39 @@ def test_bad_scripts_are_named(text, match):
         parse(text)
 
 
+def _wait_for(condition, timeout_s: float = 30.0) -> None:
+    """Until `condition()` holds (a deadline, not a fixed sleep: a loaded box is slow)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
 def _ctx(subscriber=None) -> PluginContext:
     return PluginContext("scripted", {}, Keys("t"), logging.getLogger("t"), subscriber=subscriber)
 
 
 def test_script_timing():
+    """On a sim clock the test drives (10 ms a tick), so a loaded machine changes nothing."""
+    from tokensteer_proto.clock import SimClock
+
+    clock = SimClock()
     plugin = ScriptedPlugin({"script": "0.2 left, 0.2 rest, 0.2 down", "rate_hz": 50})
-    plugin.start(_ctx())
-    t0 = time.time()
-    got = [(s.kind, s.direction, s.source_stamp - t0) for s in plugin.samples()]
+    plugin.start(PluginContext("scripted", {}, Keys("t"), logging.getLogger("t"), clock=clock))
+    got: list = []
+    thread = threading.Thread(target=lambda: got.extend((s.kind, s.direction, s.source_stamp) for s in plugin.samples()), daemon=True)
+    thread.start()
+    for tick in range(1, 200):
+        assert clock.wait_settled([thread], clock.now(), 30.0)
+        if not thread.is_alive():
+            break
+        clock.advance(tick / 100)
+    thread.join(5.0)
     seq = [(k, d) for i, (k, d, _) in enumerate(got) if i == 0 or (k, d) != got[i - 1][:2]]
     assert seq == [("discrete", "left"), ("release", None), ("discrete", "down"), ("release", None)]
     first_down = next(t for k, d, t in got if d == "down")
-    assert 0.38 < first_down < 0.5
-    assert 0.55 < got[-1][2] < 0.75
+    assert first_down == pytest.approx(0.4, abs=0.011)
+    assert got[-1][2] == pytest.approx(0.6, abs=0.03)
 
 
 def test_oracle_choice_and_errors():
@@ -85,7 +104,7 @@ def test_oracle_reaches_subgoals_in_closed_loop():
     robot = FakeRobot()
     plugin = ScriptedPlugin({"mode": "oracle", "targets": "0.6,0.1,0.3; 0.6,0.1,0.2", "burst_s": 0.1,
                              "reaction_s": 0.05, "error_rate": 0.1, "tolerance_m": 0.02, "rate_hz": 100})
-    plugin.start(_ctx(lambda key, model: robot))
+    plugin.start(_ctx(lambda key, model, wakes: robot))
     held = None
     pressed = set()
     deadline = time.time() + 5.0
@@ -115,7 +134,7 @@ def test_oracle_waits_without_robot_state_and_closes_fast():
             return float("inf")
 
     plugin = ScriptedPlugin({"mode": "oracle", "targets": "0,0,0"})
-    plugin.start(_ctx(lambda key, model: Nothing()))
+    plugin.start(_ctx(lambda key, model, wakes: Nothing()))
     got = []
     thread = threading.Thread(target=lambda: got.extend(plugin.samples()), daemon=True)
     thread.start()
@@ -141,7 +160,7 @@ def test_script_on_episode_plays_once_per_started_episode():
 
     events = Events()
     plugin = ScriptedPlugin({"script": "0.1 left", "on_episode": True, "rate_hz": 50})
-    plugin.start(_ctx(lambda key, model: events))
+    plugin.start(_ctx(lambda key, model, wakes: events))
     got: list = []
     thread = threading.Thread(target=lambda: got.extend((s.kind, time.time()) for s in plugin.samples()), daemon=True)
     thread.start()
@@ -149,14 +168,14 @@ def test_script_on_episode_plays_once_per_started_episode():
     assert got == []  # nothing before an episode starts
     t_start = time.time()
     events.start("ep-1")
-    time.sleep(0.3)
+    _wait_for(lambda: got and got[-1][0] == "release")  # the 0.1 s script played out
     first = [k for k, _ in got]
-    assert first[0] == "discrete" and first[-1] == "release" and got[0][1] - t_start < 0.1
+    assert first[0] == "discrete" and first[-1] == "release" and got[0][1] - t_start < 1.0
     events.start("ep-1")  # the same episode again: not replayed
     time.sleep(0.2)
     assert len(got) == len(first)
     events.start("ep-2")
-    time.sleep(0.3)
+    _wait_for(lambda: len(got) > len(first) and got[-1][0] == "release")
     plugin.close()
-    thread.join(1.0)
+    thread.join(5.0)
     assert [k for k, _ in got[len(first):]][-1] == "release" and len(got) > len(first)

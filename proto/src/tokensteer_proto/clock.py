@@ -74,6 +74,8 @@ class SimClock:
         """Thread ident -> the time it sleeps until."""
         self._users: set[int] = set()
         """Threads that have slept on this clock at least once (the clock-driven ones)."""
+        self._woken: set[int] = set()
+        """Sleeping threads told to return early (`wake`)."""
 
     def now(self) -> float:
         return self._t
@@ -101,13 +103,26 @@ class SimClock:
             self._waiting[ident] = deadline
             self._cond.notify_all()  # a waiter in `wait_settled` re-checks
             try:
-                while self._t < deadline:
+                while self._t < deadline and ident not in self._woken:
                     if stop is not None and stop.is_set():
                         return False
                     self._cond.wait(_STOP_POLL_S)
             finally:
-                del self._waiting[ident]
+                self._waiting.pop(ident, None)
+                self._woken.discard(ident)
         return not (stop is not None and stop.is_set())
+
+    def wake(self, thread: threading.Thread) -> bool:
+        """End `thread`'s sleep now, before its time (it returns as if its time had come), so it
+        acts at the current instant; until it sleeps again it is not `settled`. False (nothing
+        done) when it is not sleeping on this clock."""
+        with self._cond:
+            if thread.ident not in self._waiting:
+                return False
+            del self._waiting[thread.ident]
+            self._woken.add(thread.ident)
+            self._cond.notify_all()
+            return True
 
     def settled(self, threads: Iterable[threading.Thread], t: float) -> bool:
         """True when every live thread of `threads` that sleeps on this clock sleeps past `t`:

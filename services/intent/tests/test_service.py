@@ -278,3 +278,41 @@ def test_on_sim_time_a_clock_sync_answers_once_the_episode_user_has_acted():
             assert not listener.directions.queue[-1][1].active
         finally:
             listener.close()
+
+
+def test_a_started_event_wakes_the_episode_user_at_the_sync_of_its_instant():
+    """Lockstep start race: the user's thread already sleeps past the sync's time (it polled for a
+    started event just before it arrived), yet the sync's reply comes only after its press is out,
+    so an episode's first chunk is always decoded with its steering."""
+    from tokensteer_proto.messages import EpisodeEvent, SimTime
+
+    settings = _settings(unique_namespace(), "scripted", use_sim_time=True, sync_timeout_s=30.0, plugin_options={"scripted": {
+        "on_episode": True, "mode": "script"}})
+    with IntentService(settings) as svc:
+        listener = Listener(svc)
+        try:
+            def sync(t: float) -> None:
+                req = SimTime(stamp=t, seq=int(t * 100), sender="sim.t", time=t, step=0, episode_id="ep-2")
+                replies = list(listener.session.get(svc.keys.clock_sync("intent"), payload=codec.encode(req), timeout=5.0))
+                assert codec.decode(replies[0].ok.payload.to_bytes(), SimTime).time == t
+
+            sync(3.0)  # the user polls for an episode: it now sleeps until 3.01
+            deadline = time.monotonic() + 60
+            while not svc.clock.settled(list(svc._threads.values()), 3.0) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            received = svc.counters.snapshot().get("in", 0)
+            listener.session.put(svc.keys.sim_events, codec.encode(EpisodeEvent(
+                stamp=3.0, seq=1, sender="sim.t", episode_id="ep-2", kind="started",
+                detail={"user": "script", "script": "1.0 right"})))
+            while svc.counters.snapshot().get("in", 0) <= received and time.monotonic() < deadline:
+                time.sleep(0.01)
+            sync(3.0)  # the episode's first instant, before the user's sleep is over
+            # Made at 3.0, so before the reply (a reply may overtake a publication on the way here;
+            # without the wake the press would wait for a sim time after 3.01, which never comes).
+            while not any(m.active for _, m in list(listener.directions.queue)) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            active = [m for _, m in list(listener.directions.queue) if m.active]
+            assert active and active[0].direction == "right" and active[0].stamp == 3.0
+            assert svc.counters.snapshot().get("clock_sync_timeouts", 0) == 0
+        finally:
+            listener.close()

@@ -116,7 +116,7 @@ class ScriptedPlugin:
         if self.mode == "script" and self.steps is None and not self.on_episode:
             raise PluginError(context.name, "script mode needs the option `script` (a file or inline steps)")
         if self.on_episode or (self.mode == "oracle" and not self.targets):
-            self.events = context.subscribe(context.keys.sim_events, EpisodeEvent)
+            self.events = context.subscribe(context.keys.sim_events, EpisodeEvent, wakes=True)  # start on time in lockstep
         if self.mode == "oracle" or self.on_episode:
             self.robot = context.subscribe(context.keys.robot_state, RobotState)
             if not self.targets:

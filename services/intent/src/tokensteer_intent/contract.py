@@ -38,7 +38,7 @@ def check_plugin(name: str, factory: PluginFactory, max_samples: int = 20, max_s
         return []
     plugin = factory(dict(options))
     ctx = PluginContext(name, dict(options), Keys("contract"), logging.getLogger(f"contract.{name}"),
-                        subscriber=lambda key, model: _NoMessages())
+                        subscriber=lambda key, model, wakes: _NoMessages())
     plugin.start(ctx)
     items: list[object] = []
     error: list[BaseException] = []

@@ -95,17 +95,23 @@ class PluginContext:
     log: logging.Logger | logging.LoggerAdapter
     stop: threading.Event = field(default_factory=threading.Event)
     """Set when the service shuts down: `samples()` should return soon after."""
-    subscriber: Callable[[str, type[Message]], Latest[Any]] | None = None
+    subscriber: Callable[[str, type[Message], bool], Latest[Any]] | None = None
+    """(key, model, wakes) -> a view of the subscription; the service's (see `subscribe`)."""
     clock: Clock = field(default_factory=WallClock)
     """The service's clock: stamp samples with `clock.now()` and wait with `clock.sleep(s, stop)`,
     so the plugin follows sim time when the service does (a plugin that uses `time` directly keeps
     the wall clock and is not waited for at a lockstep clock sync)."""
 
-    def subscribe(self, key: str, model: type[M]) -> Latest[M]:
-        """Follow the newest `model` message on `key` (e.g. `keys.robot_state` for an oracle)."""
+    def subscribe(self, key: str, model: type[M], wakes: bool = False) -> Latest[M]:
+        """Follow the newest `model` message on `key` (e.g. `keys.robot_state` for an oracle).
+
+        `wakes`: on sim time, a new message here ends the plugin's `clock.sleep` at the next
+        lockstep clock sync, so the plugin acts on it at that instant instead of after its sleep
+        (e.g. the episode events an episode's user starts on). Read it (`get()`) each time you
+        wake: the sync waits until the plugin has seen what arrived."""
         if self.subscriber is None:
             raise RuntimeError(f"plugin {self.name}: this context has no Zenoh session to subscribe with")
-        return self.subscriber(key, model)
+        return self.subscriber(key, model, wakes)
 
 
 @runtime_checkable

@@ -9,6 +9,7 @@ it on `keys.intent_raw(source)`, feeds the filter and publishes `DirectionIntent
 
 from __future__ import annotations
 
+import functools
 import queue
 import threading
 import time
@@ -66,11 +67,18 @@ _ENDED = object()
 class _InboxView:
     """A plugin's read-only view of one subscription (decoded on the plugin's thread)."""
 
-    def __init__(self, inbox: Inbox[Any]) -> None:
+    def __init__(self, inbox: Inbox[Any], wakes: bool) -> None:
         self._inbox = inbox
+        self.wakes = wakes
+        self._seen: Any = None
 
     def get(self) -> Any:
-        return self._inbox.latest()
+        self._seen = self._inbox.latest()
+        return self._seen
+
+    def unseen(self) -> bool:
+        """Has a message arrived that the plugin has not read?"""
+        return self._inbox.latest() is not self._seen
 
     def age(self) -> float:
         return self._inbox.age()
@@ -93,6 +101,7 @@ class IntentService(Service):
         self.failed: dict[str, str] = {}
         self._contexts: dict[str, PluginContext] = {}
         self._threads: dict[str, threading.Thread] = {}
+        self._views: dict[str, list[_InboxView]] = {}
         self._health_pending = True
 
     # ----- lifecycle ------------------------------------------------------------------------
@@ -102,7 +111,7 @@ class IntentService(Service):
             self._plugin_failed(failure)
         for item in loaded:
             ctx = PluginContext(item.name, self.settings.plugin_options.get(item.name, {}), self.keys, self.log,
-                                subscriber=self._plugin_subscribe, clock=self.clock)
+                                subscriber=functools.partial(self._plugin_subscribe, item.name), clock=self.clock)
             try:
                 item.plugin.start(ctx)
             except Exception as exc:
@@ -131,8 +140,22 @@ class IntentService(Service):
             self.count("directions_out")
 
     # ----- plugin threads -------------------------------------------------------------------
-    def _plugin_subscribe(self, key: str, model: type[Message]) -> _InboxView:
-        return _InboxView(self.subscribe(key, model))
+    def _plugin_subscribe(self, plugin: str, key: str, model: type[Message], wakes: bool) -> _InboxView:
+        view = _InboxView(self.subscribe(key, model), wakes)
+        self._views.setdefault(plugin, []).append(view)
+        return view
+
+    def _woken_plugins(self) -> bool:
+        """Lockstep: wake each plugin sleeping on the clock with news on a `wakes` subscription;
+        True while any plugin has such news unread (it has yet to act on it at this instant)."""
+        pending = False
+        for name, views in self._views.items():
+            thread = self._threads.get(name)
+            if thread is not None and thread.is_alive() and any(v.wakes and v.unseen() for v in views):
+                pending = True
+                assert isinstance(self.clock, SimClock)
+                self.clock.wake(thread)
+        return pending
 
     def _pump(self, item: Loaded, ctx: PluginContext) -> None:
         """Plugin thread: iterate the plugin, enqueue only."""
@@ -179,9 +202,10 @@ class IntentService(Service):
         self.clock.advance(request.time)
         deadline = time.monotonic() + self.settings.sync_timeout_s
         while True:
+            woken = self._woken_plugins()  # e.g. an episode's started event: its user acts now
             settled = self.clock.wait_settled(list(self._threads.values()), request.time, 0.01)
             self.poll()  # after the check: a settled plugin has queued all it will at this time
-            if settled:
+            if settled and not woken:
                 break
             if time.monotonic() > deadline:
                 self.count("clock_sync_timeouts")
