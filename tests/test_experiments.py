@@ -6,6 +6,7 @@ Real processes over a real Zenoh router, the shipped embedded policy, MuJoCo: th
 
 from __future__ import annotations
 
+import doctest
 import os
 import signal
 import subprocess
@@ -24,6 +25,7 @@ from tokensteer.experiments.runner import Deployment, DeploymentOptions, TrialRu
 from tokensteer.experiments.store import RecordStore, SettingMismatch  # noqa: E402
 from tokensteer.experiments.trials import Trial, control, steer_script  # noqa: E402
 from tokensteer_policy.settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS  # noqa: E402
+from tokensteer_proto.messages import SteeringControl  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 CASES = [(10000, "left"), (10001, None), (10002, "forward")]
@@ -190,6 +192,14 @@ def test_trials_have_stable_unique_keys_and_steering_rows_pass_through():
         make_experiment("window", Params(trials=1, conditions=(Condition.parse("x:no_such_field=1"),))).trials()
     with pytest.raises(ValueError, match="LABEL"):
         Condition.parse("no colon")
+
+
+def test_condition_docstring_example_builds_a_soft_rule_control():
+    (example,) = doctest.DocTestFinder().find(Condition.parse, "Condition.parse", globs={"Condition": Condition})
+    result = doctest.DocTestRunner().run(example)
+    assert result.attempted == 1 and result.failed == 0
+    control = SteeringControl(stamp=0.0, seq=0, sender="test", **Condition.parse("soft w2:window_width=2,rule=soft:beta=2;sigma=4").control)
+    assert (control.window_width, control.rule.kind, control.rule.beta, control.rule.sigma) == (2, "soft", 2.0, 4.0)
     assert make_experiment("window", Params(paper=True)).n == 4 and make_experiment("user-study", Params(paper=True)).steps["sponge_swap"] == 3600
 
 

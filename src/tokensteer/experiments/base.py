@@ -24,8 +24,12 @@ class Condition:
 
     @classmethod
     def parse(cls, text: str) -> "Condition":
-        """`LABEL:field=value,field=value` (values JSON, else strings), e.g.
-        `soft w2:window_width=2,rule=soft,beta=2` — a steering rule the policy knows becomes a row."""
+        """`LABEL:field=value,field=value` (values JSON, else strings) -> a row of `SteeringControl`
+        fields; a rule's own parameters are `;`-separated inside its text form, e.g.
+
+        >>> Condition.parse("soft w2:window_width=2,rule=soft:beta=2;sigma=4").control
+        {'enabled': True, 'window_start': 0, 'window_width': 2, 'rule': 'soft:beta=2;sigma=4'}
+        """
         label, _, rest = text.partition(":")
         if not label.strip() or not rest.strip():
             raise ValueError(f"condition {text!r}: use LABEL:field=value[,field=value...]")
