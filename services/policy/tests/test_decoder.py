@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 import pytest
 import torch
@@ -11,38 +9,20 @@ import torch
 from tokensteer_policy.decoder import END_FAST_ID, GREEDY, Sampling, decode
 from tokensteer_policy.grammar import FastGrammar
 from tokensteer_policy.model import Vocab
+from tokensteer_policy.testing import HashModel
 
 V = 64
 FAST = 40
 END, BOS, PREFIX = 3, 1, (5, 6)
 
 
-class FakeModel:
-    """Logits depend only on the history, so one-pass and step-by-step feeding must agree."""
+class FakeModel(HashModel):
+    """`HashModel` (logits depend only on the history, so one-pass and step-by-step feeding must
+    agree) over this file's small vocabulary."""
 
     def __init__(self, start=(BOS,), end_bias: float = 0.0) -> None:
-        self.vocab = Vocab(size=V, fast_text_ids=np.arange(V - 1, V - 1 - FAST, -1), end_id=END,
-                           prefix_ids=PREFIX, start_ids=tuple(start))
-        self.end_bias = end_bias
-        self.calls: list[int] = []
-
-    def _logits(self, history: tuple[int, ...]) -> torch.Tensor:
-        seed = int.from_bytes(hashlib.sha256(repr(history).encode()).digest()[:8], "little")
-        z = torch.randn(V, generator=torch.Generator().manual_seed(seed)) * 3
-        z[END] += self.end_bias
-        return z
-
-    def prefill(self, observation):
-        state = {"h": (observation,)}
-        return state, self._logits(state["h"])
-
-    def extend(self, state, token_ids):
-        self.calls.append(len(token_ids))
-        out = []
-        for t in token_ids:
-            state["h"] = state["h"] + (int(t),)
-            out.append(self._logits(state["h"]))
-        return torch.stack(out)
+        super().__init__(Vocab(size=V, fast_text_ids=np.arange(V - 1, V - 1 - FAST, -1), end_id=END,
+                               prefix_ids=PREFIX, start_ids=tuple(start)), end_bias=end_bias)
 
 
 def test_window_forced_and_rest_from_model():
@@ -215,15 +195,9 @@ def test_byte_level_tokens_split_characters_and_the_grammar_still_guarantees_the
     g = codec.grammar()
     assert g.valid[1].any() and not np.array_equal(g.valid[0], g.valid[1])  # continuation-only tokens exist
 
-    class ByteModel(FakeModel):
-        def __init__(self):
-            super().__init__()
-            self.vocab = Vocab(size=size + 10, fast_text_ids=np.arange(size + 9, 9, -1), end_id=3, prefix_ids=PREFIX, start_ids=(BOS,))
-            self.V = size + 10
-
-        def _logits(self, history):
-            seed = int.from_bytes(hashlib.sha256(repr(history).encode()).digest()[:8], "little")
-            return torch.randn(self.V, generator=torch.Generator().manual_seed(seed)) * 3
+    def ByteModel():
+        return HashModel(Vocab(size=size + 10, fast_text_ids=np.arange(size + 9, 9, -1), end_id=3, prefix_ids=PREFIX,
+                               start_ids=(BOS,)))
 
     bad_unconstrained = 0
     for seed in range(12):
