@@ -1,7 +1,7 @@
 """Chunk decode time with Token Steering (w in {0,2,4,6}, b=0) vs plain LeRobot decoding, same model,
 same run, as ratios; and the malformed-decode rate with and without the grammar constraint.
 
-    cd /work/main && OMP_NUM_THREADS=1 uv run python services/policy/bench_decode.py [--checkpoint DIR]
+    OMP_NUM_THREADS=1 uv run python benchmarks/bench_decode.py [--checkpoint DIR]
 
 Default model: the tiny random π0-FAST (built in a temporary directory). `--checkpoint` takes any
 LeRobot π0-FAST directory with `text_tokenizer/` and `fast_tokenizer/` beside it (e.g. the
@@ -30,7 +30,7 @@ class Args:
 
 def main(args: Args) -> dict:
     from tokensteer_proto.fast import FastTokenizer
-    from tokensteer_policy import bench
+    import decode_common as bench  # benchmarks/ is on sys.path when this script runs
     from tokensteer_policy.engine import PolicyEngine
     from tokensteer_policy.settings import PolicySettings
     from tokensteer_policy.testing import make_obs

@@ -1,6 +1,6 @@
 """Sim benchmark: physics-only steps/s, control steps/s with both cameras rendered, real-time factor.
 
-    uv run python services/sim/bench_sim.py [--task block_bowl] [--steps 300]
+    uv run python benchmarks/bench_sim.py [--task block_bowl] [--steps 300]
 
 A control step is 33 physics substeps (1/15 s of sim time). "control+render" renders the exterior
 and wrist cameras once per control step, as the recorder does; real-time factor = sim time / wall time.

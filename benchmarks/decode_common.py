@@ -1,4 +1,4 @@
-"""Decode-time and validity benchmarks shared by `bench_decode.py` (CPU) and `gpu_bench.py` (CUDA).
+"""Decode-time and validity benchmarks shared by `bench_decode.py` (CPU) and `bench_decode_gpu.py` (CUDA).
 
 Timing compares, on the same model in the same run, a Token Steering decode (training layout,
 grammar constraint on, window [0, w)) with LeRobot 0.6.1's own `sample_actions_fast_kv_cache`
@@ -15,10 +15,10 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from .codec import ActionCodec
-from .decoder import Sampling, decode
-from .grammar import FastGrammar
-from .lerobot_backend import Pi0FastModel
+from tokensteer_policy.codec import ActionCodec
+from tokensteer_policy.decoder import Sampling, decode
+from tokensteer_policy.grammar import FastGrammar
+from tokensteer_policy.lerobot_backend import Pi0FastModel
 
 
 def _sync(device: torch.device) -> None:

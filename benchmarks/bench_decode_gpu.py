@@ -1,7 +1,7 @@
 """Token Steering vs LeRobot decode time on a FULL-SIZE π0-FAST architecture (PaliGemma gemma_2b,
 SigLIP So400m, vocab 257152, 224 px, bf16) with random weights, on CUDA. Not run here (no GPU).
 
-    cd /work/main && uv run python services/policy/gpu_bench.py [--runs 4] [--out result.json]
+    uv run python benchmarks/bench_decode_gpu.py [--runs 4] [--out result.json]
 
 Expected to take ~3-5 min on one H100 (build ~1 min; 4 widths x 4 observations x 2 repeats of
 TS and LeRobot decodes; 18 validity decodes of <= 120 tokens). Needs CUDA and ~25 GB of GPU memory
@@ -30,7 +30,7 @@ class Args:
     validity_runs: int  # observations for the malformed-decode rate
     max_len: int  # most tokens in an action span (bounds unconstrained decodes of the random model)
     dtype: str  # bfloat16 or float32
-    out: Path | None  # JSON result (default: $OUT/gpu_bench.json when $OUT is set)
+    out: Path | None  # JSON result (default: $OUT/bench_decode_gpu.json when $OUT is set)
     tiny_cpu: bool  # check the script on the tiny model on CPU instead
 
 
@@ -38,13 +38,13 @@ def main(args: Args) -> int:
     import torch
 
     if not args.tiny_cpu and not torch.cuda.is_available():
-        print("gpu_bench: CUDA is not available; this benchmark needs a GPU (use --tiny-cpu to check the script).",
+        print("bench_decode_gpu: CUDA is not available; this benchmark needs a GPU (use --tiny-cpu to check the script).",
               file=sys.stderr)
         return 2
     import numpy as np
     from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy
 
-    from tokensteer_policy import bench
+    import decode_common as bench  # benchmarks/ is on sys.path when this script runs
     from tokensteer_policy.codec import ActionCodec
     from tokensteer_policy.grammar import FastGrammar
     from tokensteer_policy.lerobot_backend import Pi0FastModel
@@ -89,7 +89,7 @@ def main(args: Args) -> int:
     print(bench.format_table(timing))
     for k, r in validity.items():
         print(f"{k}: {r['malformed']}/{r['decodes']} malformed {r['reasons']}")
-    out = args.out or (Path(os.environ["OUT"]) / "gpu_bench.json" if os.environ.get("OUT") else None)
+    out = args.out or (Path(os.environ["OUT"]) / "bench_decode_gpu.json" if os.environ.get("OUT") else None)
     if out:
         out.write_text(json.dumps(result, indent=2))
     return 0

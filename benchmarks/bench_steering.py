@@ -6,7 +6,7 @@ counts FAST tokens per chunk. Tokens per chunk depend on the tokenizer, so two a
 `smooth` (policy-like chunks: steering velocities that drift smoothly over the horizon) and
 `steering` (constant steering chunks only). Not a test.
 
-    OMP_NUM_THREADS=1 uv run python services/kinematics/bench_steering.py [--poses 200] [--json out.json]
+    OMP_NUM_THREADS=1 uv run python benchmarks/bench_steering.py [--poses 200] [--json out.json]
 """
 
 from __future__ import annotations
