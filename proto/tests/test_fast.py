@@ -103,7 +103,7 @@ def test_blob_round_trip(tok, saved):
     blob = fast.to_blob(saved)
     assert set(blob) == set(fast.TOKENSTEER_FILES)
     again = fast.load_blob(blob)
-    assert again.fingerprint() == tok.fingerprint()
+    assert isinstance(again, fast.CharLevelFastTokenizer) and again.fingerprint() == tok.fingerprint()
     chunk = smooth_chunks(np.random.default_rng(1), 1)[0]
     assert np.array_equal(again.encode(chunk), tok.encode(chunk))
     assert fast.FastTokenizer.load(saved).fingerprint() == tok.fingerprint()
@@ -220,8 +220,9 @@ def test_public_layout_loads_as_byte_level(public_tok, public_dir):
     assert tok.max_token == round(np.sqrt(H) * PUBLIC_SCALE)  # the seeded alphabet's top: the data's max
     assert (tok.time_horizon, tok.action_dim) == (H, D)
     assert fast.FastTokenizer.load(public_dir).time_horizon is None  # the public config leaves it open
-    with pytest.raises(TokenizationError):
-        tok.coefficient_counts()
+    # byte-level tokens can hold part of a coefficient: per-token counts are the character-level format's alone
+    assert isinstance(tok, fast.ByteLevelFastTokenizer) and not hasattr(tok, "coefficient_counts")
+    assert isinstance(fast.FastTokenizer.load(public_dir), fast.ByteLevelFastTokenizer)
 
 
 def test_public_encode_equals_the_public_processor_and_decodes_back(public_tok, public_processor, request):

@@ -10,10 +10,10 @@ coefficients, raise `TokenizationError` — nothing is clipped, padded or zero-f
 `transformers.AutoProcessor.from_pretrained(dir, trust_remote_code=True)` (hence LeRobot's
 pi0-FAST) read; `to_blob`/`load_blob` carry it as `PolicySpec.tokenizer_files`.
 
-Two layouts load:
-- tokensteer's (`"format": "tokensteer-fast-1"` in processor_config.json): a character-level BPE,
+Two layouts load, one `FastTokenizer` implementation each:
+- `CharLevelFastTokenizer`, tokensteer's (`"format": "tokensteer-fast-1"` in processor_config.json): a character-level BPE,
   one character per coefficient, fitted by `fit`.
-- the public FAST processor's (`physical-intelligence/fast`: no `format` key; scale, vocab_size,
+- `ByteLevelFastTokenizer`, the public FAST processor's (`physical-intelligence/fast`: no `format` key; scale, vocab_size,
   min_token and, often null, time_horizon / action_dim in processor_config.json or
   preprocessor_config.json; a `PreTrainedTokenizerFast` tokenizer.json whose BPE is byte-level).
   A byte-level token is a byte string that may hold part of a multi-byte UTF-8 character, so a
@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import json
 import math
+from abc import ABC, abstractmethod
 from importlib import resources
 from pathlib import Path
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import numpy as np
 from tokenizers import Tokenizer, decoders, models, trainers
@@ -77,31 +78,26 @@ def decoder_kind(tokenizer_json: str) -> str | None:
     return kind
 
 
-def token_text_bytes(texts: Sequence[str | None], *, byte_level: bool, special: set[int]) -> list[bytes | None]:
-    """The byte string each token's vocabulary text stands for: its raw bytes through GPT-2's table
-    (byte-level BPE) or its UTF-8 (character-level); None for a missing or special token, or a
-    byte-level text with characters outside the table. The one rule both the tokenizer and the
-    policy's codec read token bytes by."""
-    table = byte_decoder() if byte_level else None
-    out: list[bytes | None] = []
-    for i, text in enumerate(texts):
-        if not text or i in special or (table is not None and any(ch not in table for ch in text)):
-            out.append(None)
-        else:
-            out.append(bytes(table[ch] for ch in text) if table is not None else text.encode("utf-8"))
-    return out
+def coefficients_from_bytes(data: bytes, min_token: int) -> np.ndarray:
+    """FAST bytes -> flat int64 coefficients: their strict UTF-8 text, one character per coefficient,
+    shifted by `min_token` (UnicodeDecodeError if not valid UTF-8). The one decode arithmetic the
+    tokenizer, the policy's chunk codec and its steering rules' per-token coefficients share."""
+    return fp.from_text(data.decode("utf-8", errors="strict"), min_token)
 
 
-class FastTokenizer:
-    """A fitted FAST tokenizer for H x D chunks (values normally normalised into [-1, 1])."""
+class FastTokenizer(ABC):
+    """A fitted FAST tokenizer for H x D chunks (values normally normalised into [-1, 1]).
+
+    Two formats (module docstring), one implementation each: `CharLevelFastTokenizer` (tokensteer's,
+    what `fit` makes) and `ByteLevelFastTokenizer` (the public FAST processor's). They differ only in
+    how a vocabulary text becomes bytes (`text_bytes`), how ids become coefficients, and what a
+    directory of them holds; `load`/`load_blob` pick the implementation."""
+
+    byte_level: ClassVar[bool]
+    """The BPE is byte-level (the public layout): a token may hold part of a coefficient."""
 
     def __init__(self, bpe: Tokenizer, *, scale: float, min_token: int, max_token: int,
-                 time_horizon: int | None, action_dim: int | None, byte_level: bool = False,
-                 vocab_size: int | None = None, config: dict | None = None,
-                 files: dict[str, bytes] | None = None) -> None:
-        """`byte_level=True` (public layout, see the module docstring) takes the config's
-        `vocab_size` (ids the BPE lacks, special tokens and tokens no encoding produces are
-        unknown ids), the original `config` and data `files` (what `to_blob` carries)."""
+                 time_horizon: int | None, action_dim: int | None) -> None:
         if not (scale > 0 and math.isfinite(scale)) or min_token > 0 or max_token < 0:
             raise TokenizationError(f"bad tokenizer parameters: scale={scale}, tokens [{min_token}, {max_token}]")
         if (time_horizon is None) != (action_dim is None) or (time_horizon is not None and (time_horizon < 1 or action_dim < 1)):
@@ -113,46 +109,45 @@ class FastTokenizer:
         self.time_horizon = None if time_horizon is None else int(time_horizon)
         """None for a public tokenizer whose config leaves the shape open (pass it to `load_blob`)."""
         self.action_dim = None if action_dim is None else int(action_dim)
-        self.byte_level = bool(byte_level)
-        self._config = config
-        self._files = files
-        if self.byte_level:
-            self._init_byte_level(vocab_size)
-            return
-        alphabet = self.max_token - self.min_token + 1
-        codes: list[np.ndarray] = []
-        for i in range(bpe.get_vocab_size()):
-            text = bpe.id_to_token(i)
-            if not text:
-                raise TokenizationError(f"BPE vocabulary has no token for id {i}")
-            values = fp.from_text(text, 0)
-            if values.min() < 0 or values.max() >= alphabet:
-                raise TokenizationError(f"token {i} holds characters outside the {alphabet}-symbol alphabet")
-            codes.append(values + self.min_token)
-        self._codes = codes
-        self._counts = np.array([c.shape[0] for c in codes], dtype=np.int64)
-        self._bytes: list[bytes | None] = [bpe.id_to_token(i).encode("utf-8") for i in range(len(codes))]
+        self._bytes: list[bytes | None] = []
+        """The byte string each id stands for; None for ids that are not action tokens."""
 
-    def _init_byte_level(self, vocab_size: int | None) -> None:
-        size = int(vocab_size) if vocab_size is not None else self.bpe.get_vocab_size()
-        if self.bpe.get_vocab_size() > size:
-            raise TokenizationError(f"BPE has {self.bpe.get_vocab_size()} ids, the config's vocab_size is {size}")
-        # no token, a special token, or a seeded raw character: None, never encoded
-        out = token_text_bytes([self.bpe.id_to_token(i) for i in range(size)], byte_level=True,
-                               special=set(self.bpe.get_added_tokens_decoder()))
-        if not any(b is not None for b in out):
-            raise TokenizationError("byte-level BPE has no byte tokens")
-        self._bytes = out
-        self._codes = []
-        self._counts = None
+    # ------------------------------------------------------ the two formats
+    @staticmethod
+    @abstractmethod
+    def text_bytes(text: str) -> bytes | None:
+        """The byte string one token's vocabulary text stands for (None: it stands for none)."""
+
+    @classmethod
+    def vocab_bytes(cls, texts: Sequence[str | None], special: set[int]) -> list[bytes | None]:
+        """`text_bytes` of every id's vocabulary text; None for a missing or special token. The one
+        rule both this tokenizer and the policy's codec read token bytes by."""
+        return [None if not text or i in special else cls.text_bytes(text) for i, text in enumerate(texts)]
+
+    @abstractmethod
+    def _flat_coefficients(self, ids: list[int], relaxed: bool) -> np.ndarray:
+        """Known ids -> flat int64 coefficients (any count; the caller checks it)."""
+
+    @abstractmethod
+    def config(self) -> dict:
+        """The processor_config.json contents."""
+
+    @abstractmethod
+    def to_blob(self) -> dict[str, bytes]:
+        """The tokenizer directory as file name -> bytes (for `PolicySpec.tokenizer_files`)."""
+
+    @abstractmethod
+    def _directory_files(self, files: dict[str, bytes]) -> dict[str, bytes]:
+        """The data files `write_blob` writes for this tokenizer's validated blob `files` (no code)."""
 
     # ----------------------------------------------------------------- fitting
     @classmethod
     def fit(cls, chunks: np.ndarray, scale: float = 10.0, vocab_size: int = 1024, *,
-            bound: float = 1.0, min_frequency: int = 2) -> FastTokenizer:
-        """Fit BPE on `chunks` (N, H, D). The alphabet covers every coefficient seen in the data
-        and every coefficient any chunk with |values| <= `bound` can produce (|c| <= bound*sqrt(H)*scale),
-        so every normalised chunk is encodable. `vocab_size` must exceed the alphabet size."""
+            bound: float = 1.0, min_frequency: int = 2) -> CharLevelFastTokenizer:
+        """Fit a character-level BPE (tokensteer's format) on `chunks` (N, H, D). The alphabet covers
+        every coefficient seen in the data and every coefficient any chunk with |values| <= `bound`
+        can produce (|c| <= bound*sqrt(H)*scale), so every normalised chunk is encodable.
+        `vocab_size` must exceed the alphabet size."""
         data = np.asarray(chunks, dtype=np.float64)
         if data.ndim != 3 or data.shape[0] < 1 or not np.all(np.isfinite(data)):
             raise TokenizationError(f"fit needs finite chunks of shape (N, H, D), got {data.shape}")
@@ -169,7 +164,7 @@ class FastTokenizer:
         trainer = trainers.BpeTrainer(vocab_size=vocab_size, min_frequency=min_frequency, show_progress=False,
                                       special_tokens=[], initial_alphabet=alphabet, limit_alphabet=len(alphabet))
         bpe.train_from_iterator((fp.to_text(c, lo) for c in coeffs), trainer=trainer, length=len(coeffs))
-        return cls(bpe, scale=scale, min_token=lo, max_token=hi, time_horizon=horizon, action_dim=dim)
+        return CharLevelFastTokenizer(bpe, scale=scale, min_token=lo, max_token=hi, time_horizon=horizon, action_dim=dim)
 
     # ------------------------------------------------------------- properties
     @property
@@ -181,23 +176,6 @@ class FastTokenizer:
         """The byte string each id stands for: its text's UTF-8 (character-level) or its raw bytes
         (byte-level); b"" for ids that are not action tokens. What the policy's codec reads."""
         return [b or b"" for b in self._bytes]
-
-    def _char_level(self, what: str) -> None:
-        if self.byte_level:
-            raise TokenizationError(f"{what}: byte-level tokens can hold part of a coefficient; use token_bytes()")
-
-    def coefficient_counts(self) -> np.ndarray:
-        """(vocab_size,) int64: how many DCT coefficients each token id expands to (character-level only)."""
-        self._char_level("coefficient_counts")
-        return self._counts.copy()
-
-    def token_coefficients(self, token_id: int) -> np.ndarray:
-        """The quantised coefficients (already shifted back by min_token) token `token_id` stands for
-        (character-level only)."""
-        self._char_level("token_coefficients")
-        if not 0 <= token_id < self.vocab_size:
-            raise TokenizationError(f"token id {token_id} outside [0, {self.vocab_size})")
-        return self._codes[token_id].copy()
 
     # ------------------------------------------------------- encode / decode
     def _check_shape(self, chunk: np.ndarray) -> None:
@@ -220,19 +198,8 @@ class FastTokenizer:
         return coeff
 
     def encode(self, chunk: np.ndarray) -> np.ndarray:
-        """(H, D) chunk -> int64 FAST token ids. Raises TokenizationError / SpecMismatchError.
-        Byte-level ids are checked to decode back to the chunk's coefficients (a BPE without some
-        byte would otherwise drop it silently)."""
-        coeff = self.coefficients(chunk)
-        ids = np.asarray(self.bpe.encode(fp.to_text(coeff, self.min_token)).ids, dtype=np.int64)
-        if self.byte_level:
-            try:
-                back = self.decode_coefficients(ids, *coeff.shape)
-            except TokenizationError as exc:
-                raise TokenizationError(f"the byte-level BPE cannot encode this chunk exactly: {exc}") from exc
-            if not np.array_equal(back, coeff):
-                raise TokenizationError("the byte-level BPE cannot encode this chunk exactly")
-        return ids
+        """(H, D) chunk -> int64 FAST token ids. Raises TokenizationError / SpecMismatchError."""
+        return np.asarray(self.bpe.encode(fp.to_text(self.coefficients(chunk), self.min_token)).ids, dtype=np.int64)
 
     def decode_coefficients(self, ids: np.ndarray | list[int], horizon: int | None = None,
                             dim: int | None = None, *, relaxed: bool = False) -> np.ndarray:
@@ -246,42 +213,19 @@ class FastTokenizer:
         if arr.ndim != 1 or (arr.size and arr.dtype.kind not in "iu"):
             raise TokenizationError(f"ids must be a flat integer sequence, got dtype {arr.dtype} shape {arr.shape}")
         bad = (arr < 0) | (arr >= self.vocab_size)
-        if self.byte_level and not bad.all():
+        if not bad.all():  # ids inside the vocabulary that stand for no bytes are unknown too
             bad[~bad] = [self._bytes[i] is None for i in arr[~bad].tolist()]
         if bad.any():
             if not relaxed:
                 raise TokenizationError(f"unknown token id(s) {arr[bad][:5].tolist()} (vocab {self.vocab_size})")
             arr = arr[~bad]
         n = horizon * dim
-        if self.byte_level:
-            flat = self._byte_level_coefficients(arr.tolist(), relaxed)
-        else:
-            parts = [self._codes[i] for i in arr.tolist()]
-            flat = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        flat = self._flat_coefficients(arr.tolist(), relaxed)
         if flat.shape[0] != n:
             if not relaxed:
                 raise TokenizationError(f"{arr.size} ids decode to {flat.shape[0]} coefficients, expected {horizon}x{dim}={n}")
             flat = np.pad(flat[:n], (0, max(0, n - flat.shape[0])))
         return flat.reshape(horizon, dim)
-
-    def _byte_level_coefficients(self, ids: list[int], relaxed: bool) -> np.ndarray:
-        """Byte tokens -> flat coefficients: strict UTF-8, the BPE's own decode agreeing (what
-        LeRobot decodes with), every coefficient inside [min_token, max_token]."""
-        data = b"".join(self._bytes[i] for i in ids)
-        try:
-            text = data.decode("utf-8", errors="strict")
-        except UnicodeDecodeError as exc:
-            if not relaxed:
-                raise TokenizationError(f"FAST bytes are not valid UTF-8 ({exc.reason} at byte {exc.start})") from exc
-            text = data.decode("utf-8", errors="replace")  # what the tokenizer's lossy decode gives
-        flat = fp.from_text(text, self.min_token)
-        if not relaxed:
-            if self.bpe.decode(ids, skip_special_tokens=False) != text:
-                raise TokenizationError("the BPE's own decode differs from the tokens' bytes")
-            if flat.size and (flat.min() < self.min_token or flat.max() > self.max_token):
-                raise TokenizationError(f"ids decode to coefficients in [{flat.min()}, {flat.max()}], outside the "
-                                        f"tokenizer's [{self.min_token}, {self.max_token}]")
-        return flat
 
     def decode(self, ids: np.ndarray | list[int], horizon: int | None = None, dim: int | None = None,
                *, relaxed: bool = False) -> np.ndarray:
@@ -289,34 +233,6 @@ class FastTokenizer:
         return fp.dequantise(self.decode_coefficients(ids, horizon, dim, relaxed=relaxed), self.scale)
 
     # -------------------------------------------------------- save / load
-    def config(self) -> dict:
-        """The processor_config.json contents (a byte-level tokenizer's: as loaded)."""
-        if self._config is not None:
-            return dict(self._config)
-        return {
-            "processor_class": fp.PROCESSOR_CLASS,
-            "auto_map": {"AutoProcessor": f"{fp.PROCESSOR_FILE[:-3]}.{fp.PROCESSOR_CLASS}"},
-            "format": fp.FORMAT,
-            "scale": self.scale,
-            "min_token": self.min_token,
-            "max_token": self.max_token,
-            "vocab_size": self.vocab_size,
-            "time_horizon": self.time_horizon,
-            "action_dim": self.action_dim,
-        }
-
-    def to_blob(self) -> dict[str, bytes]:
-        """The tokenizer directory as file name -> bytes (for `PolicySpec.tokenizer_files`); a
-        byte-level tokenizer's data files as loaded (no processor code)."""
-        if self._files is not None:
-            return dict(self._files)
-        source = resources.files("tokensteer_proto").joinpath("fast_processor.py").read_bytes()
-        return {
-            fp.PROCESSOR_CONFIG: json.dumps(self.config(), indent=2).encode(),
-            fp.TOKENIZER_FILE: self.bpe.to_str().encode(),
-            fp.PROCESSOR_FILE: source,
-        }
-
     def save(self, directory: str | Path) -> Path:
         """Write the directory (created if missing) that `load` and `AutoProcessor` read."""
         return write_blob(self.to_blob(), directory)
@@ -337,6 +253,169 @@ class FastTokenizer:
 
         h = hashlib.sha256(json.dumps(self.config(), sort_keys=True).encode() + self.bpe.to_str().encode())
         return h.hexdigest()[:16]
+
+
+class CharLevelFastTokenizer(FastTokenizer):
+    """tokensteer's format: a character-level BPE, every token whole characters, one per coefficient."""
+
+    byte_level: ClassVar[bool] = False
+
+    def __init__(self, bpe: Tokenizer, *, scale: float, min_token: int, max_token: int,
+                 time_horizon: int | None, action_dim: int | None) -> None:
+        super().__init__(bpe, scale=scale, min_token=min_token, max_token=max_token,
+                         time_horizon=time_horizon, action_dim=action_dim)
+        alphabet = self.max_token - self.min_token + 1
+        texts = [bpe.id_to_token(i) for i in range(bpe.get_vocab_size())]
+        codes: list[np.ndarray] = []
+        for i, text in enumerate(texts):
+            if not text:
+                raise TokenizationError(f"BPE vocabulary has no token for id {i}")
+            values = fp.from_text(text, 0)
+            if values.min() < 0 or values.max() >= alphabet:
+                raise TokenizationError(f"token {i} holds characters outside the {alphabet}-symbol alphabet")
+            codes.append(values + self.min_token)
+        self._codes = codes
+        self._bytes = self.vocab_bytes(texts, special=set())
+
+    @staticmethod
+    def text_bytes(text: str) -> bytes:
+        return text.encode("utf-8")
+
+    def coefficient_counts(self) -> np.ndarray:
+        """(vocab_size,) int64: how many DCT coefficients each token id expands to."""
+        return np.array([c.shape[0] for c in self._codes], dtype=np.int64)
+
+    def token_coefficients(self, token_id: int) -> np.ndarray:
+        """The quantised coefficients (already shifted back by min_token) token `token_id` stands for."""
+        if not 0 <= token_id < self.vocab_size:
+            raise TokenizationError(f"token id {token_id} outside [0, {self.vocab_size})")
+        return self._codes[token_id].copy()
+
+    def _flat_coefficients(self, ids: list[int], relaxed: bool) -> np.ndarray:
+        parts = [self._codes[i] for i in ids]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    def config(self) -> dict:
+        return {
+            "processor_class": fp.PROCESSOR_CLASS,
+            "auto_map": {"AutoProcessor": f"{fp.PROCESSOR_FILE[:-3]}.{fp.PROCESSOR_CLASS}"},
+            "format": fp.FORMAT,
+            "scale": self.scale,
+            "min_token": self.min_token,
+            "max_token": self.max_token,
+            "vocab_size": self.vocab_size,
+            "time_horizon": self.time_horizon,
+            "action_dim": self.action_dim,
+        }
+
+    def to_blob(self) -> dict[str, bytes]:
+        """Config, BPE and this package's processor source."""
+        source = resources.files("tokensteer_proto").joinpath("fast_processor.py").read_bytes()
+        return {
+            fp.PROCESSOR_CONFIG: json.dumps(self.config(), indent=2).encode(),
+            fp.TOKENIZER_FILE: self.bpe.to_str().encode(),
+            fp.PROCESSOR_FILE: source,
+        }
+
+    def _directory_files(self, files: dict[str, bytes]) -> dict[str, bytes]:
+        return {name: files[name] for name in (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE)}
+
+
+class ByteLevelFastTokenizer(FastTokenizer):
+    """The public FAST processor's format: a byte-level BPE whose tokens may hold part of a
+    multi-byte character; ids the BPE lacks, special tokens and tokens no encoding produces are
+    unknown ids."""
+
+    byte_level: ClassVar[bool] = True
+    _TABLE: ClassVar[dict[str, int] | None] = None
+
+    def __init__(self, bpe: Tokenizer, *, scale: float, min_token: int, max_token: int,
+                 time_horizon: int | None, action_dim: int | None, vocab_size: int | None = None,
+                 config: dict | None = None, files: dict[str, bytes] | None = None) -> None:
+        """`vocab_size` is the config's; `config` and the data `files` are kept as loaded (what
+        `config()` and `to_blob` give back)."""
+        super().__init__(bpe, scale=scale, min_token=min_token, max_token=max_token,
+                         time_horizon=time_horizon, action_dim=action_dim)
+        self._config = config
+        self._files = files
+        size = int(vocab_size) if vocab_size is not None else bpe.get_vocab_size()
+        if bpe.get_vocab_size() > size:
+            raise TokenizationError(f"BPE has {bpe.get_vocab_size()} ids, the config's vocab_size is {size}")
+        # no token, a special token, or a seeded raw character: None, never encoded
+        self._bytes = self.vocab_bytes([bpe.id_to_token(i) for i in range(size)],
+                                       special=set(bpe.get_added_tokens_decoder()))
+        if not any(b is not None for b in self._bytes):
+            raise TokenizationError("byte-level BPE has no byte tokens")
+
+    @staticmethod
+    def text_bytes(text: str) -> bytes | None:
+        """Raw bytes through GPT-2's table; None for a text with characters outside it."""
+        if ByteLevelFastTokenizer._TABLE is None:
+            ByteLevelFastTokenizer._TABLE = byte_decoder()
+        table = ByteLevelFastTokenizer._TABLE
+        return None if any(ch not in table for ch in text) else bytes(table[ch] for ch in text)
+
+    def encode(self, chunk: np.ndarray) -> np.ndarray:
+        """As `FastTokenizer.encode`, the ids checked to decode back to the chunk's coefficients (a
+        BPE without some byte would otherwise drop it silently)."""
+        coeff = self.coefficients(chunk)
+        ids = super().encode(chunk)
+        try:
+            back = self.decode_coefficients(ids, *coeff.shape)
+        except TokenizationError as exc:
+            raise TokenizationError(f"the byte-level BPE cannot encode this chunk exactly: {exc}") from exc
+        if not np.array_equal(back, coeff):
+            raise TokenizationError("the byte-level BPE cannot encode this chunk exactly")
+        return ids
+
+    def _flat_coefficients(self, ids: list[int], relaxed: bool) -> np.ndarray:
+        """Byte tokens -> flat coefficients: strict UTF-8, the BPE's own decode agreeing (what
+        LeRobot decodes with), every coefficient inside [min_token, max_token]."""
+        data = b"".join(self._bytes[i] for i in ids)
+        try:
+            flat = coefficients_from_bytes(data, self.min_token)
+        except UnicodeDecodeError as exc:
+            if not relaxed:
+                raise TokenizationError(f"FAST bytes are not valid UTF-8 ({exc.reason} at byte {exc.start})") from exc
+            # what the tokenizer's lossy decode gives
+            return fp.from_text(data.decode("utf-8", errors="replace"), self.min_token)
+        if not relaxed:
+            if self.bpe.decode(ids, skip_special_tokens=False) != data.decode("utf-8"):
+                raise TokenizationError("the BPE's own decode differs from the tokens' bytes")
+            if flat.size and (flat.min() < self.min_token or flat.max() > self.max_token):
+                raise TokenizationError(f"ids decode to coefficients in [{flat.min()}, {flat.max()}], outside the "
+                                        f"tokenizer's [{self.min_token}, {self.max_token}]")
+        return flat
+
+    def config(self) -> dict:
+        """As loaded."""
+        return dict(self._config or {})
+
+    def to_blob(self) -> dict[str, bytes]:
+        """The data files as loaded (no processor code)."""
+        return dict(self._files or {})
+
+    def _directory_files(self, files: dict[str, bytes]) -> dict[str, bytes]:
+        """Its data files as they came, except the config: written as processor_config.json with
+        `auto_map` pointed at this package's processor (which reads byte-level tokenizers too) and
+        `max_token` filled in, so `AutoProcessor` loads it without the sender's code."""
+        cfg = self.config()
+        cfg.update(processor_class=fp.PROCESSOR_CLASS, max_token=self.max_token,
+                   auto_map={"AutoProcessor": f"{fp.PROCESSOR_FILE[:-3]}.{fp.PROCESSOR_CLASS}"})
+        blob = {name: files[name] for name in (fp.TOKENIZER_FILE, TOKENIZER_CONFIG, SPECIAL_TOKENS_MAP) if name in files}
+        blob[fp.PROCESSOR_CONFIG] = json.dumps(cfg, indent=2).encode()
+        return blob
+
+
+def implementation(tokenizer_json: str) -> type[FastTokenizer]:
+    """The FastTokenizer implementation for a BPE, by its decoder kind (`decoder_kind`): ByteLevel
+    -> ByteLevelFastTokenizer, none or Fuse -> CharLevelFastTokenizer; TokenizationError otherwise."""
+    kind = decoder_kind(tokenizer_json)
+    if kind == "ByteLevel":
+        return ByteLevelFastTokenizer
+    if kind in (None, "Fuse"):
+        return CharLevelFastTokenizer
+    raise TokenizationError(f"FAST tokenizer decoder {kind!r} is not supported (ByteLevel or none/Fuse)")
 
 
 def _check_names(files: dict[str, bytes]) -> None:
@@ -401,9 +480,9 @@ def _load_byte_level(files: dict[str, bytes], config_name: str, cfg: dict, bpe: 
     max_token = int(cfg["max_token"]) if cfg.get("max_token") is not None else min_token + _alphabet_top(bpe)
     horizon, dim = _shape(cfg, time_horizon, action_dim)
     data = {n: bytes(files[n]) for n in files if n != fp.PROCESSOR_FILE}
-    return FastTokenizer(bpe, scale=float(cfg["scale"]), min_token=min_token, max_token=max_token,
-                         time_horizon=horizon, action_dim=dim, byte_level=True, vocab_size=int(cfg["vocab_size"]),
-                         config=cfg, files=data)
+    return ByteLevelFastTokenizer(bpe, scale=float(cfg["scale"]), min_token=min_token, max_token=max_token,
+                                  time_horizon=horizon, action_dim=dim, vocab_size=int(cfg["vocab_size"]),
+                                  config=cfg, files=data)
 
 
 def load_blob(files: dict[str, bytes], *, time_horizon: int | None = None,
@@ -427,8 +506,8 @@ def load_blob(files: dict[str, bytes], *, time_horizon: int | None = None,
         if cfg.get("format") != fp.FORMAT or configs[0] != fp.PROCESSOR_CONFIG:
             raise TokenizationError(f"tokenizer format {cfg.get('format')!r} in {configs[0]}, expected {fp.FORMAT!r}")
         horizon, dim = _shape(cfg, time_horizon, action_dim)
-        tok = FastTokenizer(bpe, scale=float(cfg["scale"]), min_token=int(cfg["min_token"]),
-                            max_token=int(cfg["max_token"]), time_horizon=horizon, action_dim=dim)
+        tok = CharLevelFastTokenizer(bpe, scale=float(cfg["scale"]), min_token=int(cfg["min_token"]),
+                                     max_token=int(cfg["max_token"]), time_horizon=horizon, action_dim=dim)
     except (TokenizationError, SpecMismatchError):
         raise
     except Exception as exc:  # json, tokenizers and int() raise assorted types
@@ -447,14 +526,7 @@ def write_blob(files: dict[str, bytes], directory: str | Path) -> Path:
     tok = load_blob(files)
     root = Path(directory)
     root.mkdir(parents=True, exist_ok=True)
-    if tok.byte_level:
-        cfg = tok.config()
-        cfg.update(processor_class=fp.PROCESSOR_CLASS, max_token=tok.max_token,
-                   auto_map={"AutoProcessor": f"{fp.PROCESSOR_FILE[:-3]}.{fp.PROCESSOR_CLASS}"})
-        blob = {name: files[name] for name in (fp.TOKENIZER_FILE, TOKENIZER_CONFIG, SPECIAL_TOKENS_MAP) if name in files}
-        blob[fp.PROCESSOR_CONFIG] = json.dumps(cfg, indent=2).encode()
-    else:
-        blob = {name: files[name] for name in (fp.PROCESSOR_CONFIG, fp.TOKENIZER_FILE)}
+    blob = tok._directory_files(files)
     # The processor file is code that AutoProcessor runs: always write our own, never the sender's.
     blob[fp.PROCESSOR_FILE] = resources.files("tokensteer_proto").joinpath("fast_processor.py").read_bytes()
     for name, data in blob.items():

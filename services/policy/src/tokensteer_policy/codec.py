@@ -16,25 +16,27 @@ from typing import Any
 
 import numpy as np
 
-from tokensteer_proto.errors import SpecMismatchError
-from tokensteer_proto.fast import decoder_kind, token_text_bytes
-from tokensteer_proto.fast_processor import dequantise, from_text
+from tokensteer_proto import fast
+from tokensteer_proto.errors import SpecMismatchError, TokenizationError
+from tokensteer_proto.fast_processor import dequantise
 from tokensteer_proto.normalize import Normalizer
 
 from .grammar import FastGrammar
 
 
 def token_bytes(bpe: Any, size: int) -> list[bytes]:
-    """The byte string each of `size` token ids stands for (b"" for special tokens)."""
+    """The byte string each of `size` token ids stands for (b"" for special tokens), by the rule of
+    the proto FastTokenizer implementation for this BPE's format."""
     backend = getattr(bpe, "backend_tokenizer", None) or getattr(bpe, "_tokenizer", None)
     if backend is None:
         raise SpecMismatchError("FAST processor's bpe_tokenizer has no `tokenizers` backend")
-    kind = decoder_kind(backend.to_str())
-    if kind not in ("ByteLevel", None, "Fuse"):
-        raise SpecMismatchError(f"FAST tokenizer decoder {kind!r} is not supported (ByteLevel or none/Fuse)")
+    try:
+        implementation = fast.implementation(backend.to_str())
+    except TokenizationError as exc:
+        raise SpecMismatchError(str(exc)) from exc
     raw = bpe.convert_ids_to_tokens(list(range(size)))
     special = set(getattr(bpe, "all_special_ids", []) or [])
-    return [b or b"" for b in token_text_bytes(raw, byte_level=kind == "ByteLevel", special=special)]
+    return [b or b"" for b in implementation.vocab_bytes(raw, special)]
 
 
 @dataclass
@@ -78,16 +80,16 @@ class ActionCodec:
             return Decoded(False, "no action tokens")
         if any(not 0 <= t < self.vocab_size for t in fast_ids):
             return Decoded(False, "token outside the FAST vocabulary")
+        data = b"".join(self.token_bytes[t] for t in fast_ids)
         try:
-            text = b"".join(self.token_bytes[t] for t in fast_ids).decode("utf-8", errors="strict")
+            flat = fast.coefficients_from_bytes(data, self.min_token)
         except UnicodeDecodeError:
             return Decoded(False, "FAST bytes are not valid UTF-8 (a coefficient split across the end)")
-        if self.bpe.decode(list(fast_ids)) != text:
+        if self.bpe.decode(list(fast_ids)) != data.decode("utf-8"):
             return Decoded(False, "the FAST processor's decode differs from the token bytes")
-        if len(text) != self.n_coeff:
-            return Decoded(False, f"decodes to {len(text)} coefficients, expected {self.horizon}x{self.action_dim}={self.n_coeff}")
-        coeff = from_text(text, self.min_token).reshape(self.horizon, self.action_dim)
-        norm = dequantise(coeff, self.scale)
+        if flat.size != self.n_coeff:
+            return Decoded(False, f"decodes to {flat.size} coefficients, expected {self.horizon}x{self.action_dim}={self.n_coeff}")
+        norm = dequantise(flat.reshape(self.horizon, self.action_dim), self.scale)
         if not np.all(np.isfinite(norm)):
             return Decoded(False, "non-finite normalised actions")
         actions = self.normalizer.unnormalize(norm)

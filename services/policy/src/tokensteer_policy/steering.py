@@ -20,6 +20,7 @@ from typing import ClassVar, Sequence
 
 import numpy as np
 
+from tokensteer_proto.fast import coefficients_from_bytes
 from tokensteer_proto.messages import SteeringRule
 
 from .model import Vocab
@@ -35,12 +36,12 @@ class TokenCoefficients:
     character) writes no coefficient of its own: `lengths` is 0 for it."""
 
     def __init__(self, token_bytes: Sequence[bytes], min_token: int) -> None:
-        codes: list[list[int]] = []
+        codes: list[np.ndarray] = []
         for bs in token_bytes:
             try:
-                codes.append([ord(ch) + int(min_token) for ch in bs.decode("utf-8", errors="strict")])
+                codes.append(coefficients_from_bytes(bs, int(min_token)))
             except UnicodeDecodeError:
-                codes.append([])
+                codes.append(np.zeros(0, dtype=np.int64))
         self.lengths = np.array([len(c) for c in codes], dtype=np.int64)
         width = max(1, int(self.lengths.max(initial=0)))
         self.codes = np.zeros((len(codes), width), dtype=np.float64)
