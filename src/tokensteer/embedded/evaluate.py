@@ -62,8 +62,8 @@ class EvalConfig:
     """Where to write eval.json (and per-episode rows)."""
 
     def __post_init__(self) -> None:
-        if not 1 <= self.execute <= 10:
-            raise ValueError("execute must be within 1..10 (the horizon)")
+        if self.execute < 1:  # its upper bound is the policy's horizon, checked when the policy loads
+            raise ValueError("execute must be at least 1")
         if self.sampling not in ("greedy", "sample"):
             raise ValueError("sampling must be greedy or sample")
         from tokensteer_proto.messages import SteeringRule
@@ -73,7 +73,8 @@ class EvalConfig:
 
 @dataclass
 class Runner:
-    """The policy (backend + decoder + codec) and the envs of one process."""
+    """The policy (the policy service's own `PolicyEngine`: backend + decoder + codec, built from the
+    checkpoint's spec) and the envs of one process."""
 
     cfg: EvalConfig
     envs: dict = field(default_factory=dict)
@@ -81,25 +82,39 @@ class Runner:
     def __post_init__(self) -> None:
         import torch
         from tokensteer_kinematics import SteeringSpec
-        from tokensteer_policy.codec import ActionCodec
-        from tokensteer_policy.lerobot_backend import Pi0FastModel, load_policy
-        from tokensteer_proto.fast import FastTokenizer
-        from tokensteer_policy.steering import TokenCoefficients
-        from tokensteer_proto.messages import NormStats, SteeringRule
-        from tokensteer_proto.normalize import Normalizer
+        from tokensteer_policy.engine import PolicyEngine
+        from tokensteer_policy.settings import PolicySettings
+        from tokensteer_proto import fast
+        from tokensteer_proto.messages import SteeringRule
 
         torch.set_num_threads(1)
         root = Path(self.cfg.checkpoint)
-        self.policy = load_policy(root / "checkpoint", root / "text_tokenizer", root / "fast_tokenizer", device="cpu")
-        stats = json.loads((root / "checkpoint" / "stats.json").read_text())
-        st, ac = stats["observation.state"], stats["action"]
-        self.model = Pi0FastModel(self.policy, layout="training", state_q01=np.array(st["q01"]), state_q99=np.array(st["q99"]))
-        norm = Normalizer("quantile", NormStats(q01=np.array(ac["q01"]), q99=np.array(ac["q99"])), 8)
-        self.codec = ActionCodec(self.policy.action_tokenizer, 10, 8, norm)
-        self.grammar = self.codec.grammar() if self.cfg.grammar else None
+        # every field that shapes decoding is given, so TOKENSTEER_* variables meant for a policy
+        # service do not change an evaluation
+        settings = PolicySettings(backend="checkpoint", checkpoint=root / "checkpoint", text_tokenizer=root / "text_tokenizer",
+                                  fast_tokenizer=root / "fast_tokenizer", stats_file=None, device="cpu", dtype="float32",
+                                  layout="training", cameras=None, state_clip=None, constrained=self.cfg.grammar,
+                                  sampling="greedy", max_len=120, execute_steps=self.cfg.execute, spec_version=None)
+        self.engine = PolicyEngine.from_settings(settings)
+        """Chunk shape, normalisation and tokenizer all from the checkpoint (no 10 x 8 here)."""
         self.rule = SteeringRule.parse(self.cfg.rule)
-        self.coefficients = TokenCoefficients(self.codec.token_bytes, self.codec.min_token)
-        self.steer_spec = SteeringSpec("embedded", 10, 8, CONTROL_HZ, norm, FastTokenizer.load(root / "fast_tokenizer"))
+        e = self.engine
+        tokenizer = fast.load_blob(e.tokenizer_files, time_horizon=e.horizon, action_dim=e.action_dim)
+        self.steer_spec = SteeringSpec(e.spec_version, e.horizon, e.action_dim, CONTROL_HZ, e.codec.normalizer, tokenizer)
+
+    @property
+    def model(self):
+        """The engine's model (for diagnostics that decode by hand)."""
+        return self.engine.model
+
+    @property
+    def codec(self):
+        return self.engine.codec
+
+    @property
+    def grammar(self):
+        """The engine's grammar constraint, None with `--no-grammar`."""
+        return self.engine.grammar if self.engine.constrained else None
 
     def env(self, task: str):
         from tokensteer_sim.env import SimEnv
@@ -126,7 +141,7 @@ class Runner:
                 prelude: Callable[[Any], Any] | None = None) -> dict[str, Any]:
         """One closed-loop episode; `prelude(env) -> frame`, if given, moves the robot after the reset
         (e.g. a scripted displacement) and the policy takes over from the frame it returns."""
-        from tokensteer_policy.decoder import GREEDY, Sampling, decode
+        from tokensteer_policy.decoder import GREEDY, Sampling
 
         cfg = self.cfg
         env = self.env(task)
@@ -148,18 +163,16 @@ class Runner:
         while step < max_steps:
             steering = steer is not None and step / CONTROL_HZ < cfg.steer_s
             ids = self.steering_ids(steer, env) if steering else []
-            r = decode(self.model, self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
-                       w=cfg.w if steering else 0, sampling=sampling.for_chunk(chunks), max_len=120,
-                       constraint=self.grammar, rule=self.rule, coefficients=self.coefficients)
+            inference = self.engine.infer(self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
+                                          w=cfg.w if steering else 0, chunk_index=chunks, rule=self.rule, sampling=sampling)
+            r, dec = inference.result, inference.chunk
             chunks += 1
             steered_chunks += steering
             decode_ms.append(r.total_ms)
-            ok, why = r.well_formed
-            dec = self.codec.decode(r.action_fast_ids) if ok else None
             n_tokens.append(len(r.action_fast_ids))
             steered_tokens += int(r.forced.sum())
-            if dec is None or not dec.valid:
-                invalid[why or dec.reason] += 1
+            if not dec.valid:
+                invalid[dec.reason] += 1
                 frame = env.step(None)
                 step += 1
                 continue

@@ -123,10 +123,12 @@ class PolicyEngine:
         return self.codec.action_dim
 
     def infer(self, observation: Any, steering_ids: Sequence[int] = (), b: int = 0, w: int = 0,
-              chunk_index: int = 0, rule: SteeringRule | None = None) -> Inference:
-        """One decode (the episode's `chunk_index`-th), steered by `rule` (default: the fixed window);
-        the chunk is un-normalised only when it decodes strictly to H x D."""
-        r = decode(self.model, observation, steering_ids, b=b, w=w, sampling=self.sampling.for_chunk(chunk_index),
+              chunk_index: int = 0, rule: SteeringRule | None = None, sampling: Sampling | None = None) -> Inference:
+        """One decode (the episode's `chunk_index`-th), steered by `rule` (default: the fixed window),
+        sampled by `sampling` (default: the engine's); the chunk is un-normalised only when it decodes
+        strictly to H x D."""
+        sampling = self.sampling if sampling is None else sampling
+        r = decode(self.model, observation, steering_ids, b=b, w=w, sampling=sampling.for_chunk(chunk_index),
                    max_len=self.max_len, constraint=self.grammar if self.constrained else None,
                    force_prefix=self.constrained or None, rule=rule, coefficients=self.coefficients)
         ok, reason = r.well_formed
