@@ -45,7 +45,7 @@ def main(args: Args) -> int:
     from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy
 
     import decode_common as bench  # benchmarks/ is on sys.path when this script runs
-    from tokensteer_policy.codec import ActionCodec
+    from tokensteer_policy.action_codec import ActionCodec
     from tokensteer_policy.grammar import FastGrammar
     from tokensteer_policy.lerobot_backend import Pi0FastModel
     from tokensteer_policy.testing import make_obs

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from tokensteer.embedded.evaluate import EvalConfig, Runner
+from tokensteer.training.evaluate import EvalConfig, Runner
 from tokensteer.experiments.runner import Deployment, DeploymentOptions, TrialRunner
 from tokensteer.experiments.trials import Trial, control, steer_script
 from tokensteer_policy.settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS

@@ -1,7 +1,7 @@
 """Fixed vs soft vs adaptive steering on a trained policy, with the paper's window protocol.
 
 block_bowl, 1 m/s toward one of the four blocks for the first second, b = 0, greedy, execute 4, 300
-steps an episode (as the injection-window sweep in docs/embedded-policy.md), in process through `tokensteer eval`'s runner (src/tokensteer/embedded/evaluate.py). One command:
+steps an episode (as the injection-window sweep in docs/embedded-policy.md), in process through `tokensteer eval`'s runner (src/tokensteer/training/evaluate.py). One command:
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 uv run python benchmarks/bench_steering_rules.py \\
         --seeds 20 --budget-min 90 --out runs/steering-rules [--checkpoint DIR] [--settings fixed@2 adaptive@6 ...]
@@ -87,7 +87,7 @@ def table(summary: dict) -> str:
 
 
 def main(args: Args) -> dict:
-    from tokensteer.embedded.evaluate import EvalConfig, Runner
+    from tokensteer.training.evaluate import EvalConfig, Runner
     from tokensteer_policy.settings import EMBEDDED_DIR
 
     settings = {s: parse_setting(s) for s in args.settings}

@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from tokensteer_policy.codec import ActionCodec
+from tokensteer_policy.action_codec import ActionCodec
 from tokensteer_policy.decoder import Sampling, decode
 from tokensteer_policy.grammar import FastGrammar
 from tokensteer_policy.lerobot_backend import Pi0FastModel

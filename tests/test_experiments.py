@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("tokensteer_policy")
-from tokensteer.embedded.evaluate import EvalConfig, Runner  # noqa: E402
+from tokensteer.training.evaluate import EvalConfig, Runner  # noqa: E402
 from tokensteer.experiments.base import Condition, Params, experiment_names, make_experiment  # noqa: E402
 from tokensteer.experiments.run import run_experiments  # noqa: E402
 from tokensteer.experiments.runner import Deployment, DeploymentOptions, TrialRunner  # noqa: E402

@@ -275,7 +275,7 @@ def collect(
     shard_episodes: Annotated[int, typer.Option(help="Episodes per shard (one LeRobot dataset each; an interruption loses at most one).")] = 200,
 ) -> None:
     """Record scripted-expert demonstrations (perturbed, relabelled) as LeRobot datasets; the same command resumes an interrupted run."""
-    from .embedded.collect import CollectConfig, collect as run_collect
+    from .training.collect import CollectConfig, collect as run_collect
 
     counts = {"block_bowl": block_bowl, "language_blocks": language_blocks, "scattered_blocks": scattered_blocks,
               "drawer": drawer, "sponge_swap": sponge_swap}
@@ -310,7 +310,7 @@ def train(
     warmup: Annotated[int, typer.Option(help="Learning-rate warm-up steps.")] = 300,
 ) -> None:
     """Fit the FAST tokenizer and train the tiny pi0-FAST on the demonstrations (resumable)."""
-    from .embedded.train import TrainConfig, train as run_train
+    from .training.train import TrainConfig, train as run_train
 
     cfg = TrainConfig(data=data, out=out, seed=seed, tasks=tuple(t.strip() for t in tasks.split(",")) if tasks else None, steps=steps, batch_size=batch_size, lr=lr, eval_every=eval_every,
                       patience=patience, fast_vocab=fast_vocab, width=width, depth=depth, mlp_dim=mlp_dim,
@@ -343,7 +343,7 @@ def eval_(
     out: Annotated[Optional[Path], typer.Option(help="Directory for eval.json and episodes.jsonl.")] = None,
 ) -> None:
     """Run the embedded policy closed-loop in the sim: success, failure modes, picks, SIR, latency."""
-    from .embedded.evaluate import EvalConfig, evaluate
+    from .training.evaluate import EvalConfig, evaluate
 
     from tokensteer_policy.settings import EMBEDDED_DIR
 
@@ -370,7 +370,7 @@ def diagnose(
     """Coupling and commitment: two quick diagnostics that predict steered SIR (see docs/embedded-policy.md)."""
     from tokensteer_policy.settings import EMBEDDED_DIR
 
-    from .embedded.diagnose import DiagnoseConfig, diagnose as run_diagnose
+    from .training.diagnose import DiagnoseConfig, diagnose as run_diagnose
 
     cfg = DiagnoseConfig(checkpoint=checkpoint or EMBEDDED_DIR, coupling_seeds=coupling_seeds,
                          commitment_seeds=commitment_seeds,

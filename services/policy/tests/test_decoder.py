@@ -177,7 +177,7 @@ def _byte_level_fast(seed: int = 0):
 
 
 def test_byte_level_tokens_split_characters_and_the_grammar_still_guarantees_the_count():
-    from tokensteer_policy.codec import ActionCodec, token_bytes
+    from tokensteer_policy.action_codec import ActionCodec, token_bytes
     from tokensteer_proto.messages import NormStats
     from tokensteer_proto.normalize import Normalizer
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tokensteer_policy.codec import ActionCodec
+from tokensteer_policy.action_codec import ActionCodec
 from tokensteer_policy.decoder import Sampling, decode
 from tokensteer_policy.grammar import FastGrammar
 from tokensteer_policy.lerobot_backend import CheckpointError, Pi0FastModel, load_policy

@@ -17,7 +17,7 @@ from tokensteer_proto.errors import SpecMismatchError, TokenizationError
 from tokensteer_proto.messages import NormStats, SteeringRule
 from tokensteer_proto.normalize import Normalizer
 
-from .codec import ActionCodec, Decoded
+from .action_codec import ActionCodec, Decoded
 from .decoder import DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy

@@ -1,4 +1,4 @@
-"""The embedded-policy pipeline: chunk building, job scheduling, summaries (fast); collect -> train -> eval (slow)."""
+"""The training pipeline (tokensteer.training): chunk building, job scheduling, summaries (fast); collect -> train -> eval (slow)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tokensteer.embedded.data import Demos
+from tokensteer.training.data import Demos
 
 
 def _demos(lengths):
@@ -31,7 +31,7 @@ def test_chunks_stay_in_their_episode_and_pad_with_a_hold():
 
 
 def test_scheduler_never_over_asks():
-    from tokensteer.embedded.collect import CollectConfig, _Scheduler
+    from tokensteer.training.collect import CollectConfig, _Scheduler
 
     cfg = CollectConfig(root="unused", episodes={"block_bowl": 2, "scattered_blocks": 1})
     s = _Scheduler(cfg)
@@ -43,7 +43,7 @@ def test_scheduler_never_over_asks():
 
 
 def test_summary_counts_sir_and_modes():
-    from tokensteer.embedded.evaluate import summarise
+    from tokensteer.training.evaluate import summarise
 
     row = dict(task="block_bowl", instruction="i", steer="left", success=True, mode="success", steps=10,
                picked="b", picked_direction="left", target=None, chunks=2, invalid={}, clipped_actions=0,
@@ -58,9 +58,9 @@ def test_summary_counts_sir_and_modes():
 
 @pytest.mark.slow
 def test_collect_train_eval_end_to_end(tmp_path):
-    from tokensteer.embedded.collect import CollectConfig, collect
-    from tokensteer.embedded.evaluate import EvalConfig, evaluate
-    from tokensteer.embedded.train import TrainConfig, train
+    from tokensteer.training.collect import CollectConfig, collect
+    from tokensteer.training.evaluate import EvalConfig, evaluate
+    from tokensteer.training.train import TrainConfig, train
 
     data = tmp_path / "demos"
     summary = collect(CollectConfig(root=data, episodes={"block_bowl": 2, "scattered_blocks": 1}, image_size=32))
@@ -75,7 +75,7 @@ def test_collect_train_eval_end_to_end(tmp_path):
 
 def test_approach_push_moves_the_tool_toward_the_experts_block():
     """Real physics: the push is a level tool velocity at the drawn speed toward the block the expert will pick."""
-    from tokensteer.embedded.collect import CollectConfig, _approach_push, _chosen_block
+    from tokensteer.training.collect import CollectConfig, _approach_push, _chosen_block
     from tokensteer_sim.env import SimEnv
 
     cfg = CollectConfig(root="unused", push_prob=1.0, push_speed=(0.3, 0.3), push_s=(0.6, 0.6))
@@ -101,7 +101,7 @@ def test_approach_push_moves_the_tool_toward_the_experts_block():
 
 def test_a_descending_push_descends_toward_the_block_and_levels_off_at_the_floor():
     """Real physics: a push with descent 1 goes down as fast as it goes across, until PUSH_FLOOR_Z."""
-    from tokensteer.embedded.collect import PUSH_FLOOR_Z, CollectConfig, _approach_push, _chosen_block
+    from tokensteer.training.collect import PUSH_FLOOR_Z, CollectConfig, _approach_push, _chosen_block
     from tokensteer_sim.env import SimEnv
 
     cfg = CollectConfig(root="unused", push_prob=1.0, push_speed=(0.3, 0.3), push_s=(0.4, 0.4), push_descent=(1.0, 1.0))
@@ -126,7 +126,7 @@ def test_a_descending_push_descends_toward_the_block_and_levels_off_at_the_floor
 
 def test_expert_demonstrations_approach_level_first():
     """The expert's first third of a second toward any block is a level transit (what a steering chunk looks like)."""
-    from tokensteer.embedded.diagnose import expert_first_chunk
+    from tokensteer.training.diagnose import expert_first_chunk
     from tokensteer_sim.env import SimEnv
     from tokensteer_sim.tasks.blocks import DIRECTIONS
 
@@ -144,7 +144,7 @@ def test_expert_demonstrations_approach_level_first():
 
 
 def test_coupling_counts_a_chunk_toward_the_block_and_not_a_descent():
-    from tokensteer.embedded.diagnose import chunk_displacement, moves_toward, summarise
+    from tokensteer.training.diagnose import chunk_displacement, moves_toward, summarise
     from tokensteer_kinematics.model import default_model
     from tokensteer_proto import robot
 
@@ -169,8 +169,8 @@ def test_collect_stops_cleanly_on_request_with_a_loadable_dataset(tmp_path):
     """A stop (the CLI's SIGTERM / SIGINT) ends collection with the dataset finalised, not corrupt."""
     import threading
 
-    from tokensteer.embedded.collect import EPISODES_FILE, CollectConfig, collect
-    from tokensteer.embedded.data import load_demos
+    from tokensteer.training.collect import EPISODES_FILE, CollectConfig, collect
+    from tokensteer.training.data import load_demos
 
     stop = threading.Event()
     root = tmp_path / "demos"
@@ -198,8 +198,8 @@ def test_an_interrupted_collection_resumes_with_the_same_episodes(tmp_path):
     records the rest, ending with the seeds an uninterrupted run keeps."""
     import json
 
-    from tokensteer.embedded.collect import EPISODES_FILE, CollectConfig, collect
-    from tokensteer.embedded.data import load_demos
+    from tokensteer.training.collect import EPISODES_FILE, CollectConfig, collect
+    from tokensteer.training.data import load_demos
 
     def config(root, n):
         return CollectConfig(root=root, episodes={"scattered_blocks": n}, image_size=16, shard_episodes=2)
@@ -221,8 +221,8 @@ def test_an_interrupted_collection_resumes_with_the_same_episodes(tmp_path):
 
 
 def test_load_demos_keeps_only_the_chosen_tasks(tmp_path):
-    from tokensteer.embedded.collect import CollectConfig, collect
-    from tokensteer.embedded.data import load_demos
+    from tokensteer.training.collect import CollectConfig, collect
+    from tokensteer.training.data import load_demos
 
     collect(CollectConfig(root=tmp_path / "d", episodes={"block_bowl": 1, "scattered_blocks": 2}, image_size=16))
     everything = load_demos(tmp_path / "d")
@@ -238,6 +238,6 @@ def test_load_demos_keeps_only_the_chosen_tasks(tmp_path):
 
 
 def test_sources_name_a_dataset_and_optionally_some_of_its_tasks():
-    from tokensteer.embedded.data import parse_sources
+    from tokensteer.training.data import parse_sources
 
     assert parse_sources("runs/a, runs/b:drawer+sponge_swap") == [(Path("runs/a"), None), (Path("runs/b"), ("drawer", "sponge_swap"))]
