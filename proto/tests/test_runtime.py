@@ -188,3 +188,28 @@ def test_queries_that_waited_too_long_are_answered_stale_not_handled():
             peer.query(peer.keys.policy_infer, peer.message(DirectionIntent, active=False, source="later"), DirectionIntent,
                        timeout_s=5.0)  # an idle service handles the next one as usual
             assert svc.handled == 2
+
+
+def test_a_latest_wins_inbox_counts_every_message_replaced_before_anyone_read_it():
+    """Replaced while still raw, or decoded (by an `age()` check) and then replaced: both are
+    `superseded`; a message `latest()` handed out is not."""
+    import threading
+
+    from tokensteer_proto.runtime import Counters, Inbox
+
+    counters = Counters()
+    inbox = Inbox("k", DirectionIntent, False, counters, lambda key, exc: None, threading.Event())
+
+    def intent(seq: int) -> bytes:
+        return codec.encode(DirectionIntent(stamp=1.0, seq=seq, sender="t", active=False, source="t"))
+
+    inbox.push(intent(1))
+    inbox.push(intent(2))  # 1 replaced raw
+    inbox.age()  # 2 decoded, not read
+    inbox.push(intent(3))
+    inbox.decode_pending()  # 2 replaced after decoding
+    assert counters.snapshot()["superseded"] == 2
+    assert inbox.latest().seq == 3  # read
+    inbox.push(intent(4))
+    inbox.decode_pending()
+    assert counters.snapshot()["superseded"] == 2 and inbox.latest().seq == 4

@@ -168,9 +168,6 @@ def _legit_windows(d: Deployment, w: int = 2) -> set[tuple[int, ...]]:
     return {tuple(int(i) for i in t.ids[:w]) for t in d.tokens.since(0) if t.sender.startswith("kinematics.")}
 
 
-# `slow` until the loop steers again on main: after the rebase onto main's sim-clock changes
-# (8d405ff) no steered decode happened in the fault deployment (docs/faults.md, "Not done")
-@pytest.mark.slow
 def test_schema_valid_hostile_messages_never_steer(deployment: Deployment, measured: Measurements) -> None:
     d = deployment
     spec = codec.decode(next(iter(d.session.get(d.keys.policy_spec, timeout=WAIT_S))).ok.payload.to_bytes(), PolicySpec)
@@ -202,10 +199,10 @@ def test_schema_valid_hostile_messages_never_steer(deployment: Deployment, measu
             tokens(episode_id="another-episode"),                                     # someone else's episode
             replay,
         ]
-        for payload in variants:
-            d.session.put(d.keys.steering_tokens, payload)
+        for payload in variants:  # BLOCK: every message leaves this session (the default drops under load)
+            d.session.put(d.keys.steering_tokens, payload, congestion_control=zenoh.CongestionControl.BLOCK)
         for stamp in (now - 30.0, now + 3600.0):  # replayed / future intents, in a direction nobody asked for
-            d.session.put(d.keys.intent_direction, codec.encode(DirectionIntent(
+            d.session.put(d.keys.intent_direction, congestion_control=zenoh.CongestionControl.BLOCK, payload=codec.encode(DirectionIntent(
                 stamp=stamp, seq=i, sender="hostile", active=True, source="hostile", direction="down",
                 vector=np.array([0.0, 0.0, -1.0]), magnitude=0.5, confidence=1.0)))
         sent += len(variants) + 2
@@ -238,7 +235,7 @@ def test_schema_valid_hostile_messages_never_steer(deployment: Deployment, measu
     # each hostile intent is refused as stale, or superseded unread in the latest-wins inbox (by the
     # next one, hostile or the intent service's own at 50 Hz)
     stale = delta(after_kin, before_kin, "StaleError")
-    assert stale > 0 and stale + delta(after_kin, before_kin, "superseded") >= 200, (stale, after_kin)
+    assert stale > 0 and stale + delta(after_kin, before_kin, "superseded") >= 200, {k: delta(after_kin, before_kin, k) for k in after_kin}
     d.command(action="stop")
     measured.add(f"{sent} schema-valid hostile steering tokens and intents + bad commands", "refused, never steer",
                  policy_refusals=refused, policy_dropped_unread=dropped, kinematics_stale=stale,
@@ -265,9 +262,6 @@ def _bad_chunk(kind: str, obs: Observation, spec_version: str) -> bytes:
     return codec.encode(ActionChunk.model_validate({**fields, "actions": actions}))
 
 
-# `slow` until the loop steers again on main: after the rebase onto main's sim-clock changes
-# (8d405ff) no steered decode happened in the fault deployment (docs/faults.md, "Not done")
-@pytest.mark.slow
 def test_a_hostile_policy_cannot_move_the_arm(deployment: Deployment, measured: Measurements) -> None:
     """The real policy frozen, a hostile queryable answers every observation with a chunk that
     must not be executed: each is refused and the arm holds still."""

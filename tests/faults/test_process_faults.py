@@ -94,8 +94,6 @@ def test_policy_lost_mid_episode_the_arm_holds_and_resumes_after_restart(deploym
                  restart_s=round(restart_s, 1), resumed_after_s=round(resumed.stamp - t1, 1))
 
 
-# all `slow` until the loop steers again on main (see test_hostile_input.py)
-@pytest.mark.slow
 @pytest.mark.parametrize("victim, how", [("kinematics", "SIGKILL"), ("kinematics", "SIGSTOP"), ("intent", "SIGKILL"), ("intent", "SIGSTOP")])
 def test_steering_source_lost_steering_stops_and_comes_back(deployment: Deployment, measured: Measurements, victim: str, how: str) -> None:
     d = deployment

@@ -1,6 +1,6 @@
 """Load and soak: the whole loop at 15 Hz with intents at 50 Hz, measured.
 
-The CI variant runs 60 s of wall clock (the sim has no faster-than-real-time clock in the full
+The CI variant runs 30 s of wall clock (the sim has no faster-than-real-time clock in the full
 loop yet); the long one is `slow`: `TOKENSTEER_SOAK_S=1800 ./run test tests/faults/test_soak.py -m slow -s`
 (30 min by default). Both report RSS drift per service, the control loop's period jitter (from
 the sim's RobotState stamps, one per control step), late and invalid chunks, holds, and every
@@ -29,7 +29,7 @@ def _delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
     return {k: v - before.get(k, 0) for k, v in sorted(after.items()) if v - before.get(k, 0)}
 
 
-@pytest.mark.parametrize("seconds", [pytest.param(30, id="ci", marks=[pytest.mark.slow, pytest.mark.timeout(startup_timeout_s() + 300)]),
+@pytest.mark.parametrize("seconds", [pytest.param(30, id="ci", marks=[pytest.mark.timeout(startup_timeout_s() + 300)]),
                                      pytest.param(LONG_S, marks=[pytest.mark.slow, pytest.mark.timeout(LONG_S + 600)], id="long")])
 def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds: int) -> None:
     d = deployment

@@ -97,6 +97,8 @@ class Inbox(Generic[M]):
         self._lock = threading.Lock()
         self._latest: M | None = None
         self._latest_at: float | None = None
+        self._handed: M | None = None
+        """The message `latest()` last returned (read, so not superseded unread)."""
 
     def push(self, payload: bytes) -> None:
         """Zenoh callback side: enqueue only, within FIFO_DEPTH payloads and FIFO_BYTES bytes. An
@@ -136,6 +138,8 @@ class Inbox(Generic[M]):
                     continue
                 self._counters.add("in")
                 self._latest, self._latest_at = msg, received
+                if self._depth == 1 and self._ready and self._ready[0] is not self._handed:
+                    self._counters.add("superseded")  # decoded, then replaced before anyone read it
                 self._ready.append(msg)
 
     def drain(self) -> list[M]:
@@ -149,7 +153,9 @@ class Inbox(Generic[M]):
     def latest(self) -> M | None:
         """The newest valid message received so far (or None)."""
         self.decode_pending()
-        return self._latest
+        with self._lock:
+            self._handed = self._latest
+        return self._handed
 
     def age(self) -> float:
         """Seconds since the newest valid message arrived (on sim time: since it was stamped; infinity if none)."""
