@@ -45,7 +45,16 @@ def test_every_message_type_crosses_processes(client, echo):
     wait_alive(client, keys_in.alive("echo"))
     received: queue.Queue = queue.Queue()
     subs = [client.declare_subscriber(f"{keys_out.prefix}/**", lambda s: received.put((str(s.key_expr), s.payload.to_bytes())))]
-    time.sleep(0.3)  # let the subscription reach the router
+    # the subscription has reached the router once a probe comes back (an explicit wait, not a fixed sleep);
+    # the probe is one of the messages sent below, so a late echo of it only repeats what arrives anyway
+    probe = next(m for m in sample_messages() if m.TYPE in PUBSUB_KEYS)
+    deadline = time.monotonic() + 30
+    while received.empty():
+        assert time.monotonic() < deadline, "no echo of the probe within 30 s"
+        client.put(PUBSUB_KEYS[probe.TYPE](keys_in), codec.encode(probe))
+        time.sleep(0.1)
+    while not received.empty():
+        received.get()
     sent = {}
     for msg in sample_messages():
         if msg.TYPE in PUBSUB_KEYS:
