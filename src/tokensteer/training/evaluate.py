@@ -22,8 +22,6 @@ import numpy as np
 
 from tokensteer_proto.robot import CONTROL_HZ
 
-from .collect import state_vector
-
 
 @dataclass(frozen=True)
 class EvalConfig:
