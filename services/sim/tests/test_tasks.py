@@ -85,7 +85,7 @@ def test_pick_path_efficiency_is_measured_from_the_start_to_the_lift() -> None:
 def test_the_bowl_is_directly_under_the_gripper_and_each_block_where_its_direction_points() -> None:
     """The paper's injection-window layout: steering 'left' points straight at the left block, at
     its ring distance (20 cm; 15 cm back, the arm's reach near its base)."""
-    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, DIRECTIONS, RING
+    from tokensteer_sim.tasks.blocks import BOWL_CENTRE, DIRECTIONS, RING, nominal_block_xy
 
     with SimEnv("block_bowl", render=False) as env:
         env.reset(0)
@@ -95,6 +95,8 @@ def test_the_bowl_is_directly_under_the_gripper_and_each_block_where_its_directi
             d = env.physics.data.body(block).xpos[:2] - tool
             assert abs(np.linalg.norm(d) - RING[direction]) < 0.04, direction
             assert np.dot(d / np.linalg.norm(d), DIRECTIONS[direction]) > 0.98, direction
+            # the plots' nominal place, within the bowl's and the block's jitter
+            assert np.linalg.norm(env.physics.data.body(block).xpos[:2] - nominal_block_xy(direction)) < 0.045
 
 
 def test_language_hint_steers_only_while_the_tool_heads_to_a_wrong_block() -> None:

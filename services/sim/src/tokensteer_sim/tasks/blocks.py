@@ -32,7 +32,9 @@ the expert cannot grasp closer than ~0.29 m to the robot base (x <= 0.27 failed)
 
 def nominal_block_xy(direction: str) -> np.ndarray:
     """Where the `direction` block stands before the per-episode jitter (x-y, m)."""
-    return BOWL_CENTRE + RING[direction] * DIRECTIONS[direction]
+    return BOWL_CENTRE + RING[direction] * np.asarray(DIRECTIONS[direction])
+
+
 HEADING_STEPS = 5
 """The simulated user judges where the tool is heading from its last third of a second."""
 NEAR = 0.03
