@@ -9,7 +9,8 @@ The token math, shared with `tokensteer_proto.fast`:
   --x scale, round--> integers --flatten frequency-major (row k holds every dim's k-th
   coefficient)--> H*D ints --minus min_token, chr()--> a string --BPE--> token ids.
 Decoding reverses it: ids -> token strings -> concatenated chars -> ord() + min_token -> (H, D)
--> / scale -> inverse DCT.
+-> / scale -> inverse DCT. The BPE may be character-level (tokensteer's) or byte-level (the public
+FAST tokenizer's, written here by `tokensteer_proto.fast.write_blob`): `bpe_tokenizer` decodes both.
 """
 
 from __future__ import annotations
@@ -58,13 +59,14 @@ class TokensteerFastProcessor:
     """
 
     def __init__(self, bpe_tokenizer: Any, scale: float, min_token: int, max_token: int,
-                 time_horizon: int, action_dim: int, vocab_size: int) -> None:
+                 time_horizon: int | None, action_dim: int | None, vocab_size: int) -> None:
         self.bpe_tokenizer = bpe_tokenizer
         self.scale = float(scale)
         self.min_token = int(min_token)
         self.max_token = int(max_token)
-        self.time_horizon = int(time_horizon)
-        self.action_dim = int(action_dim)
+        # None when the config leaves the shape open (a public FAST config): pass it to `decode`
+        self.time_horizon = None if time_horizon is None else int(time_horizon)
+        self.action_dim = None if action_dim is None else int(action_dim)
         self.vocab_size = int(vocab_size)
 
     def __call__(self, action_chunk: Any) -> list[list[int]]:
@@ -85,6 +87,8 @@ class TokensteerFastProcessor:
                relaxed: bool = False) -> np.ndarray:
         """Decode a list of id lists to (B, H, D). Strict: raises ValueError unless every list
         decodes to exactly H*D coefficients. `relaxed=True` pads/truncates (analysis only)."""
+        if not (time_horizon or self.time_horizon) or not (action_dim or self.action_dim):
+            raise ValueError("the chunk shape is not in the config: pass time_horizon and action_dim")
         horizon = int(time_horizon or self.time_horizon)
         dim = int(action_dim or self.action_dim)
         out = []
@@ -117,5 +121,5 @@ class TokensteerFastProcessor:
         bpe = PreTrainedTokenizerFast(
             tokenizer_file=os.path.join(root, TOKENIZER_FILE), clean_up_tokenization_spaces=False
         )
-        return cls(bpe, cfg["scale"], cfg["min_token"], cfg["max_token"], cfg["time_horizon"],
-                   cfg["action_dim"], cfg["vocab_size"])
+        return cls(bpe, cfg["scale"], cfg["min_token"], cfg["max_token"], cfg.get("time_horizon"),
+                   cfg.get("action_dim"), cfg["vocab_size"])
