@@ -157,10 +157,10 @@ def test_a_killed_run_resumed_ends_with_the_records_of_an_uninterrupted_one(all_
     subprocess.run(command, cwd=REPO, env=env, check=True, capture_output=True, timeout=1500)
     resumed = RecordStore(tmp_path / "window").load()
     uninterrupted = RecordStore(out / "window").load()
-    # Every trial once, none lost or repeated, with the sim's verdict. Not the whole record: an
-    # episode's first chunk is sometimes decoded before its steering tokens reach the policy (a
-    # lockstep start race, not yet fixed), which changes the path but, at 12 steps, not the verdict.
-    judged = lambda rs: [{k: r[k] for k in ("key", "seed", "tags", "end", "success", "picked", "steps")} for r in rs]  # noqa: E731
+    # Every trial once, none lost or repeated, with the sim's verdict and the same steering (every
+    # steered chunk forced the same number of tokens: the lockstep start race is fixed).
+    judged = lambda rs: [{k: r[k] for k in ("key", "seed", "tags", "end", "success", "picked", "steps",  # noqa: E731
+                                            "tokens_forced", "steered_chunks")} for r in rs]
     assert judged(resumed) == judged(uninterrupted)
 
 
