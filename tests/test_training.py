@@ -73,55 +73,40 @@ def test_collect_train_eval_end_to_end(tmp_path):
     assert ev["results"]["latency"]["decodes"] >= 5
 
 
-def test_approach_push_moves_the_tool_toward_the_experts_block():
-    """Real physics: the push is a level tool velocity at the drawn speed toward the block the expert will pick."""
-    from tokensteer.training.collect import CollectConfig, _approach_push, _chosen_block
+@pytest.mark.parametrize("descent", [0.0, 1.0])
+def test_approach_push_moves_the_tool_toward_the_experts_block(descent: float):
+    """Real physics: the push is a tool velocity at the drawn speed toward the block the expert
+    will pick: level, or descending as fast as it goes across until PUSH_FLOOR_Z."""
+    from tokensteer.training.collect import PUSH_FLOOR_Z, CollectConfig, _approach_push, _chosen_block
     from tokensteer_sim.env import SimEnv
 
-    cfg = CollectConfig(root="unused", push_prob=1.0, push_speed=(0.3, 0.3), push_s=(0.6, 0.6))
+    cfg = CollectConfig(root="unused", push_prob=1.0, push_speed=(0.3, 0.3), push_s=(0.6, 0.6), push_descent=(descent, descent))
     with SimEnv("block_bowl", render=False) as env:
         env.reset(5)
         block = _chosen_block(env)
         assert block in env.task.blocks
         push = _approach_push(env, block, np.random.default_rng(0), cfg)
-        assert push.steps == 9
-        start = env.physics.tool_pos
-        to_block = env.physics.data.body(block).xpos[:2] - start[:2]
-        for _ in range(push.steps):
-            env.step(np.r_[push(), 0.0])
-        moved = env.physics.tool_pos - start
-    cos = moved[:2] @ to_block / (np.linalg.norm(moved[:2]) * np.linalg.norm(to_block))
-    assert cos > 0.95 and abs(moved[2]) < 0.02
-    assert 0.5 * 0.3 * 0.6 < np.linalg.norm(moved[:2]) < 1.1 * 0.3 * 0.6
-    # no push: outside the bowl tasks, or when the draw says so
-    assert _approach_push(env, block, np.random.default_rng(0), CollectConfig(root="unused")) is None
-    with pytest.raises(ValueError):
-        CollectConfig(root="unused", push_speed=(0.5, 0.1))
-
-
-def test_a_descending_push_descends_toward_the_block_and_levels_off_at_the_floor():
-    """Real physics: a push with descent 1 goes down as fast as it goes across, until PUSH_FLOOR_Z."""
-    from tokensteer.training.collect import PUSH_FLOOR_Z, CollectConfig, _approach_push, _chosen_block
-    from tokensteer_sim.env import SimEnv
-
-    cfg = CollectConfig(root="unused", push_prob=1.0, push_speed=(0.3, 0.3), push_s=(0.4, 0.4), push_descent=(1.0, 1.0))
-    with SimEnv("block_bowl", render=False) as env:
-        env.reset(5)
-        block = _chosen_block(env)
-        push = _approach_push(env, block, np.random.default_rng(0), cfg)
-        assert push.descent == 1.0
+        assert push.steps == 9 and push.descent == descent
         start = env.physics.tool_pos
         to_block = env.physics.data.body(block).xpos[:2] - start[:2]
         for _ in range(push.steps):
             env.step(np.r_[push(), 0.0])
         moved = env.physics.tool_pos - start
         cos = moved[:2] @ to_block / (np.linalg.norm(moved[:2]) * np.linalg.norm(to_block))
-        assert cos > 0.95 and 0.7 < -moved[2] / np.linalg.norm(moved[:2]) < 1.3
-        for _ in range(60):  # far longer than the descent to the floor takes
-            env.step(np.r_[push(), 0.0])
-        assert PUSH_FLOOR_Z - 0.03 < env.physics.tool_pos[2] < PUSH_FLOOR_Z + 0.03
-    with pytest.raises(ValueError):
-        CollectConfig(root="unused", push_descent=(1.0, 0.5))
+        assert cos > 0.95
+        across = np.linalg.norm(moved[:2])
+        if descent == 0.0:
+            assert abs(moved[2]) < 0.02 and 0.5 * 0.3 * 0.6 < across < 1.1 * 0.3 * 0.6
+        else:
+            assert 0.7 < -moved[2] / across < 1.3
+            for _ in range(60):  # far longer than the descent to the floor takes
+                env.step(np.r_[push(), 0.0])
+            assert PUSH_FLOOR_Z - 0.03 < env.physics.tool_pos[2] < PUSH_FLOOR_Z + 0.03
+    # no push: outside the bowl tasks, or when the draw says so
+    assert _approach_push(env, block, np.random.default_rng(0), CollectConfig(root="unused")) is None
+    for bad in ({"push_speed": (0.5, 0.1)}, {"push_descent": (1.0, 0.5)}):
+        with pytest.raises(ValueError):
+            CollectConfig(root="unused", **bad)
 
 
 def test_expert_demonstrations_approach_level_first():
