@@ -226,3 +226,33 @@ def test_sources_name_a_dataset_and_optionally_some_of_its_tasks():
     from tokensteer.training.data import parse_sources
 
     assert parse_sources("runs/a, runs/b:drawer+sponge_swap") == [(Path("runs/a"), None), (Path("runs/b"), ("drawer", "sponge_swap"))]
+
+
+def test_soup_averages_only_weights_and_refuses_policies_that_differ_otherwise(tmp_path):
+    import torch
+    from safetensors.torch import load_file, save_file
+    from tokensteer.training.soup import SHARED, WEIGHTS, SoupError, average
+
+    def policy(name: str, value: float, stats: str = "{}") -> Path:
+        d = tmp_path / name
+        for part in SHARED:
+            (d / part).parent.mkdir(parents=True, exist_ok=True)
+            if part.suffix:
+                (d / part).write_text(stats if part.name == "stats.json" else "{}")
+            else:
+                (d / part).mkdir()
+                (d / part / "tokenizer.json").write_text("{}")
+        save_file({"w": torch.full((2, 3), value), "steps": torch.tensor([7])}, d / WEIGHTS)
+        return d
+
+    a, b = policy("a", 1.0), policy("b", 2.0)
+    out = average([a, b], tmp_path / "soup")
+    mixed = load_file(out / WEIGHTS)
+    assert torch.equal(mixed["w"], torch.full((2, 3), 1.5)) and torch.equal(mixed["steps"], torch.tensor([7]))
+    assert (out / "fast_tokenizer" / "tokenizer.json").is_file()
+    other = policy("c", 3.0, stats='{"mean": 1}')
+    with pytest.raises(SoupError, match="stats.json"):
+        average([a, other], tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()
+    with pytest.raises(SoupError, match="exists"):
+        average([a, b], out)

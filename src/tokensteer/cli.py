@@ -356,6 +356,21 @@ def eval_(
 
 
 @app.command()
+def soup(
+    dirs: Annotated[list[Path], typer.Argument(help="Two or more trained policy directories (same ancestor, data and tokenizers).")],
+    out: Annotated[Path, typer.Option(help="New policy directory for the averaged weights.")],
+) -> None:
+    """Average the weights of trained policy directories (a model soup); everything else must be identical."""
+    from .training.soup import SoupError, average
+
+    try:
+        typer.echo(f"averaged {len(dirs)} policies into {average(dirs, out)}")
+    except SoupError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+
+
+@app.command()
 def diagnose(
     checkpoint: Annotated[Optional[Path], typer.Option(help="Trained policy directory; default: the embedded policy.")] = None,
     coupling_seeds: Annotated[int, typer.Option(help="Start states per direction for the coupling test (0: skip).")] = 10,

@@ -1,0 +1,60 @@
+"""Average the weights of trained policy directories (a "model soup", Wortsman et al. 2022).
+
+Fine-tunes of one ancestor on the same data can each be best in different directions; their
+weight average often keeps the strengths of both (measured: docs/embedded-policy.md, "Run 9+10").
+Only directories that share everything but the weights can be averaged: the architecture, the
+normalisation stats and both tokenizers must be byte-identical, else a `SoupError` names what
+differs and nothing is written.
+"""
+
+from __future__ import annotations
+
+import filecmp
+import shutil
+from pathlib import Path
+
+WEIGHTS = Path("checkpoint") / "model.safetensors"
+SHARED = (Path("checkpoint") / "tokensteer_arch.json", Path("checkpoint") / "stats.json", Path("fast_tokenizer"), Path("text_tokenizer"))
+"""What every ingredient must have identical (relative to a policy directory). Not `config.json`:
+it names its training run's tokenizer directories, which the loader overrides."""
+
+
+class SoupError(ValueError):
+    """The directories cannot be averaged (missing weights, or they differ in more than weights)."""
+
+
+def _same(a: Path, b: Path) -> bool:
+    if a.is_dir() and b.is_dir():
+        cmp = filecmp.dircmp(a, b)
+        return not (cmp.left_only or cmp.right_only or cmp.funny_files) and all(
+            filecmp.cmp(a / f, b / f, shallow=False) for f in cmp.common_files) and all(
+            _same(a / d, b / d) for d in cmp.common_dirs)
+    return a.is_file() and b.is_file() and filecmp.cmp(a, b, shallow=False)
+
+
+def average(dirs: list[Path], out: Path) -> Path:
+    """Write to `out` a policy directory whose weights are the mean of `dirs`' (the rest copied
+    from the first); returns `out`."""
+    from safetensors.torch import load_file, save_file
+
+    if len(dirs) < 2:
+        raise SoupError("average needs at least two policy directories")
+    if out.exists():
+        raise SoupError(f"{out} exists; choose a new directory")
+    for d in dirs:
+        if not (d / WEIGHTS).is_file():
+            raise SoupError(f"{d} has no {WEIGHTS}")
+        for part in SHARED:
+            if not _same(dirs[0] / part, d / part):
+                raise SoupError(f"{d / part} differs from {dirs[0] / part}: only weights may differ")
+    tensors = [load_file(d / WEIGHTS) for d in dirs]
+    if any(t.keys() != tensors[0].keys() for t in tensors):
+        raise SoupError("the checkpoints hold different tensors")
+    mean = {}
+    for name, first in tensors[0].items():
+        if any(t[name].shape != first.shape for t in tensors):
+            raise SoupError(f"tensor {name} has different shapes")
+        mean[name] = (sum(t[name].double() for t in tensors) / len(tensors)).to(first.dtype) if first.is_floating_point() else first
+    shutil.copytree(dirs[0], out)
+    save_file(mean, out / WEIGHTS, metadata={"format": "pt"})
+    return out
