@@ -266,7 +266,10 @@ def test_on_sim_time_a_clock_sync_answers_once_the_episode_user_has_acted():
             deadline = time.monotonic() + 60  # the event in the service's inbox, however loaded the box
             while svc.counters.snapshot().get("in", 0) <= received and time.monotonic() < deadline:
                 time.sleep(0.01)
-            sync(1.0, 0)  # the episode starts: the press is out before the reply
+            sync(1.0, 0)  # the episode starts: the press is made before the reply (stamped 1.0, below;
+            # the reply may overtake the publication on its way here, so wait for it to arrive)
+            while not any(m.active for _, m in list(listener.directions.queue)) and time.monotonic() < deadline:
+                time.sleep(0.01)
             active = [m for _, m in list(listener.directions.queue) if m.active]
             assert active and active[0].direction == "left" and active[0].magnitude == 0.8
             assert active[0].stamp == 1.0  # stamped with sim time
@@ -275,7 +278,10 @@ def test_on_sim_time_a_clock_sync_answers_once_the_episode_user_has_acted():
                 sync(1.0 + k / 15, k)
             assert listener.directions.queue[-1][1].active  # 14/15 s in: still steering
             sync(2.0, 15)  # one second of sim time: released
+            while listener.directions.queue[-1][1].active and time.monotonic() < deadline:
+                time.sleep(0.01)  # the release is on its way (a reply may overtake it)
             assert not listener.directions.queue[-1][1].active
+            assert listener.directions.queue[-1][1].stamp == 2.0
         finally:
             listener.close()
 
