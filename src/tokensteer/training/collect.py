@@ -225,7 +225,7 @@ def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: Collec
     speed = float(rng.uniform(*cfg.push_speed))
     steps = int(round(rng.uniform(*cfg.push_s) * FPS))
     # Drawn last, so level-push datasets recorded before this option are reproduced seed for seed.
-    descent = float(rng.uniform(*cfg.push_descent)) if cfg.push_descent != (0.0, 0.0) else 0.0
+    descent = float(rng.uniform(*cfg.push_descent)) if max(cfg.push_descent) > 0 else 0.0
     return ApproachPush.toward(env, block, speed, steps, descent)
 
 
