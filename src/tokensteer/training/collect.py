@@ -6,9 +6,9 @@ the expert's clean action at the perturbed state; the arm starts from a jittered
 light intensities are jittered per episode. Only successful episodes are kept.
 
 The *approach push* is the perturbation that makes a policy steerable: for a random fraction of a
-second at the start, the executed motion is a horizontal Cartesian velocity toward the expert's
-chosen block (what a user's 1 s steering produces, overshoot included), while the labels stay the
-expert's. States displaced toward a block are then always labelled with that block, so a policy
+second at the start, the executed motion is a Cartesian velocity toward the expert's chosen block,
+level or descending (`push_descent`) — what a user's 1 s steering produces, overshoot and the
+policy's descent included — while the labels stay the expert's. States displaced toward a block are then always labelled with that block, so a policy
 trained on them continues toward whichever block it was pushed at instead of its own mode.
 """
 
