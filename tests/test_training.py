@@ -109,6 +109,35 @@ def test_approach_push_moves_the_tool_toward_the_experts_block(descent: float):
             CollectConfig(root="unused", **bad)
 
 
+@pytest.mark.parametrize("carried", [False, True])
+def test_a_recovery_episode_starts_after_an_empty_grasp_and_is_labelled_with_the_re_grasp(carried: bool):
+    """Real physics: the unrecorded lead-in aims beside the block, closes on nothing (and carries
+    the empty gripper to the bowl when drawn); the recording starts there and the expert's labels
+    open the gripper and pick the block after all."""
+    from tokensteer.training.collect import CollectConfig, _chosen_block, missed_grasp, record_episode
+
+    cfg = CollectConfig(root="unused", miss_prob=1.0, miss_carry_prob=float(carried), miss_offset=(0.035, 0.035))
+    for seed in range(20):  # the first seed whose miss misses (a bar between the fingers can be caught anyway)
+        ep = record_episode("block_bowl", 9_600_000 + seed, cfg)
+        if ep is not None:
+            break
+    assert ep is not None
+    miss = ep.info["miss"]
+    assert miss["carried"] is carried and miss["distance"] == 0.035 and not miss["grasped"]
+    closed = ep.state[0][-1] > 0.9  # the gripper as the recording starts: shut on nothing, or opened over the bowl
+    assert closed is not carried
+    assert ep.action[0][-1] == 0.0 and ep.info["picked"] is not None and ep.info["push"] is None
+    # no miss: outside the block tasks, or when the draw says so
+    from tokensteer_sim.env import SimEnv
+
+    with SimEnv("drawer", render=False) as env:
+        env.reset(0)
+        assert missed_grasp(env, _chosen_block(env), np.random.default_rng(0), cfg) is None
+    for bad in ({"miss_prob": 1.5}, {"miss_offset": (0.05, 0.01)}):
+        with pytest.raises(ValueError):
+            CollectConfig(root="unused", **bad)
+
+
 def test_expert_demonstrations_approach_level_first():
     """The expert's first third of a second toward any block is a level transit (what a steering chunk looks like)."""
     from tokensteer.training.diagnose import expert_first_chunk

@@ -272,6 +272,7 @@ def collect(
     seed_base: Annotated[int, typer.Option(help="First demonstration seed (use a new base for an extra dataset).")] = 1_000_000,
     push_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that start with an approach push toward the expert's block.")] = 0.0,
     push_descent: Annotated[float, typer.Option(help="Largest descent speed of a push, as a fraction of its horizontal speed (drawn uniformly from 0..this; 0 keeps pushes level).")] = 0.0,
+    miss_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that record the recovery from a deliberately missed grasp (the miss itself is not recorded).")] = 0.0,
     shard_episodes: Annotated[int, typer.Option(help="Episodes per shard (one LeRobot dataset each; an interruption loses at most one).")] = 200,
 ) -> None:
     """Record scripted-expert demonstrations (perturbed, relabelled) as LeRobot datasets; the same command resumes an interrupted run."""
@@ -281,7 +282,8 @@ def collect(
               "drawer": drawer, "sponge_swap": sponge_swap}
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
                         workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
-                        push_prob=push_prob, push_descent=(0.0, push_descent), shard_episodes=shard_episodes)
+                        push_prob=push_prob, push_descent=(0.0, push_descent), miss_prob=miss_prob,
+                        shard_episodes=shard_episodes)
     stop = threading.Event()
     on_stop_signals(stop.set)  # finalise the dataset with what was kept, instead of dying mid-write
     typer.echo(json.dumps(run_collect(cfg, report=typer.echo, stop=stop), indent=2))
@@ -401,7 +403,7 @@ def demo(
     magnitude: Annotated[float, typer.Option(help="Steering speed (m/s); the paper's experiment used 1.0.")] = 1.0,
     window_width: Annotated[int, typer.Option(help="Injection window w (tokens).")] = 2,
     window_start: Annotated[int, typer.Option(help="Injection start b (action-token index).")] = 0,
-    max_steps: Annotated[int, typer.Option(help="Episode timeout in 15 Hz steps.")] = 300,
+    max_steps: Annotated[int, typer.Option(help="Episode timeout in 15 Hz steps (the block tasks' own limit, as in eval).")] = 600,
     execute: Annotated[Optional[int], typer.Option(help="Actions of each chunk executed before the next query (default: the policy's own; embedded: 4).")] = None,
     out: Annotated[Path, typer.Option(help="Where the summary, plot and video go.")] = Path("runs/demo"),
     fast: Annotated[bool, typer.Option(help="Run the sim as fast as possible instead of at 15 Hz wall clock.")] = False,

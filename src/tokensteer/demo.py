@@ -41,7 +41,8 @@ class DemoOptions:
     """How long the scripted user holds the direction at the start of the episode (s)."""
     window_start: int = 0
     window_width: int = 2
-    max_steps: int = 300
+    max_steps: int = 600
+    """Episode limit in 15 Hz steps: the block tasks' own (600), as `eval` and `up` use."""
     execute_steps: int | None = None
     """Actions of each chunk the sim executes before the next query; None: what the policy's spec
     asks for (the embedded policy: 4, twice as often as DROID's 8). The sim renders at the size

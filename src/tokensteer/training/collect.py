@@ -64,6 +64,14 @@ class CollectConfig:
     """Uniform range of the push's descent speed as a fraction of its horizontal speed. A steered
     second descends as the policy completes the chunk (17.5 cm forward, 23 cm down, run 7), so
     pushed states that descend too teach what to do from there; 0 keeps pushes level."""
+    miss_prob: float = 0.0
+    """Fraction of block-task episodes that are a *recovery*: an unrecorded lead-in where the
+    expert aims `miss_offset` beside its block, closes on nothing and lifts (and, for a
+    `miss_carry_prob` share, carries the empty gripper to the bowl and opens it); the recording
+    starts there, so the labels show the re-grasp. Such an episode has no approach push."""
+    miss_offset: tuple[float, float] = (0.025, 0.045)
+    """Uniform range of the miss's distance from the block's centre (m), in a random direction."""
+    miss_carry_prob: float = 0.5
     max_steps: int | None = None
     """Step limit of an episode (default: the task's own)."""
     workers: int = 1
@@ -86,8 +94,10 @@ class CollectConfig:
             raise ValueError("noise scales must be >= 0 and noise_corr in [0, 1)")
         if self.shard_episodes < 1:
             raise ValueError("shard_episodes must be >= 1")
-        if not 0 <= self.push_prob <= 1:
-            raise ValueError("push_prob must be within [0, 1]")
+        if not (0 <= self.push_prob <= 1 and 0 <= self.miss_prob <= 1 and 0 <= self.miss_carry_prob <= 1):
+            raise ValueError("push_prob, miss_prob and miss_carry_prob must be within [0, 1]")
+        if not 0 <= self.miss_offset[0] <= self.miss_offset[1]:
+            raise ValueError("miss_offset must be (low, high) with 0 <= low <= high")
         for lo, hi in (self.push_speed, self.push_s, self.push_descent):
             if not 0 <= lo <= hi:
                 raise ValueError("push ranges must be (low, high) with 0 <= low <= high")
@@ -139,7 +149,13 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     sigma = float(rng.choice(cfg.noise))
     block = _chosen_block(env)
     expert = env.expert(block=block) if block else env.expert()
-    push = _approach_push(env, block, np.random.default_rng([seed, 11]), cfg)
+    # Its own rng stream, so datasets recorded before this option are reproduced seed for seed.
+    miss = missed_grasp(env, block, np.random.default_rng([seed, 13]), cfg)
+    if miss is not None and miss.get("grasped"):
+        return None  # the "miss" caught the block: not a recovery demonstration
+    if miss is not None:
+        expert = env.expert(block=block)  # a fresh expert: its first waypoint is the re-approach
+    push = None if miss else _approach_push(env, block, np.random.default_rng([seed, 11]), cfg)
     frame = env.frame()
     ext, wri, st, act, exe = [], [], [], [], []
     noise = np.zeros(7)
@@ -164,7 +180,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     if not ok:
         return None
     info = {k: v for k, v in env.info().items()}
-    info.update(noise=sigma, steps=len(act), push=push.describe() if push else None)
+    info.update(noise=sigma, steps=len(act), push=push.describe() if push else None, miss=miss)
     return Episode(task, seed, env.instruction, np.stack(ext), np.stack(wri), np.stack(st), np.stack(act), np.stack(exe), info)
 
 
@@ -178,6 +194,30 @@ def _chosen_block(env) -> str | None:
     if not getattr(task, "has_bowl", False):
         return None
     return task.random_block(env.rng) if hasattr(task, "random_block") else getattr(task, "target", None)
+
+
+def missed_grasp(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> dict | None:
+    """With probability `cfg.miss_prob`, run (unrecorded, no cameras) a grasp aimed beside `block`
+    that closes on nothing; returns what was done, with `grasped` set when it caught the block anyway."""
+    if block is None or not hasattr(env.task, "block_expert") or rng.random() >= cfg.miss_prob:
+        return None
+    # Along the block's own x axis (the fingers close across its y), +-0.5 rad: an offset across
+    # it would still catch the block between the open fingers.
+    x_axis = env.physics.data.body(block).xmat.reshape(3, 3)[:2, 0]
+    angle = float(np.arctan2(x_axis[1], x_axis[0]) + rng.choice([0.0, np.pi]) + rng.uniform(-0.5, 0.5))
+    distance = float(rng.uniform(*cfg.miss_offset))
+    carry = bool(rng.random() < cfg.miss_carry_prob)
+    lead_in = env.task.block_expert(env.physics, block, aim_offset=(distance * np.cos(angle), distance * np.sin(angle)))
+    if not carry:
+        lead_in.waypoints = lead_in.waypoints[:5]  # above, down, close, lift: the empty lift
+    steps = 0
+    while not lead_in.done and steps < 600:
+        env.step(lead_in.act(env.physics), render=False)
+        steps += 1
+    geoms = env.task.geoms[block]
+    env.task.ee_path = [env.physics.tool_pos]
+    return {"distance": round(distance, 3), "angle": round(float(angle), 3), "carried": carry, "steps": steps,
+            "grasped": bool(env.physics.grasped(geoms) or env.success())}
 
 
 PUSH_FLOOR_Z = 0.10

@@ -54,12 +54,13 @@ class SimEnv:
         self.step_count = 0
         return self.frame()
 
-    def step(self, action: np.ndarray | None, hold: bool = False) -> Frame:
-        """One control step; `hold=True` (or action None) holds the arm still."""
+    def step(self, action: np.ndarray | None, hold: bool = False, render: bool = True) -> Frame:
+        """One control step; `hold=True` (or action None) holds the arm still; `render=False`
+        skips the cameras (a frame without images, for steps nobody records)."""
         self.physics.step(action if action is not None else np.zeros(8), hold=hold or action is None)
         self.step_count += 1
         self.task.after_step(self.physics)
-        return self.frame()
+        return self.frame(render)
 
     def frame(self, render: bool = True) -> Frame:
         ext = wrist = None

@@ -112,18 +112,22 @@ class _BlockTask(Task):
             where[name] = direction
         return where
 
-    def block_expert(self, physics: Physics, block: str) -> Expert:
+    def block_expert(self, physics: Physics, block: str, aim_offset: tuple[float, float] | None = None) -> Expert:
+        """The pick-and-place expert for `block`. With `aim_offset` (x, y in m) it aims that far
+        from the block's centre and never retries: a deliberate miss, the lead-in of a
+        demonstration that recovers from one."""
         if block not in self.blocks:
             raise TaskError(f"no block {block!r}; blocks: {sorted(self.blocks)}")
         half = self.blocks[block][0]
         symmetry = np.pi / 2 if half == CUBE else np.pi
+        offset = np.array([*(aim_offset or (0.0, 0.0)), 0.0])
         return WaypointExpert(pick_and_place(
-            obj_pos=lambda p: body_pos(p, block),
+            obj_pos=lambda p: body_pos(p, block) + offset,
             obj_yaw=lambda p: grasp_yaw(body_yaw(p, block), symmetry),
             place_pos=lambda p: p.data.body("bowl").xpos.copy(),
             grasp_z=half[2] + 0.002,
             place_z=BOWL_HEIGHT + 0.05,
-            held=lambda p: p.grasped(self.geoms[block]),
+            held=None if aim_offset is not None else lambda p: p.grasped(self.geoms[block]),
         ))
 
     def info(self) -> dict[str, Any]:
