@@ -109,6 +109,30 @@ def test_approach_push_moves_the_tool_toward_the_experts_block(descent: float):
             CollectConfig(root="unused", **bad)
 
 
+def test_a_swing_push_turns_the_base_toward_a_side_block_only():
+    """Real physics: with swing_prob 1 a push toward a block beside the tool is the base joint alone
+    (the tool swings on an arc toward that side); a block ahead or behind still gets a straight push."""
+    from tokensteer.training.collect import ApproachPush, CollectConfig, SwingPush, _approach_push
+    from tokensteer_sim.env import SimEnv
+
+    cfg = CollectConfig(root="unused", push_prob=1.0, swing_prob=1.0, swing_speed=(0.3, 0.3), push_s=(1.0, 1.0))
+    with SimEnv("block_bowl", render=False) as env:
+        env.reset(5)
+        for direction, block in env.task.block_in.items():
+            push = _approach_push(env, block, np.random.default_rng(0), cfg, np.random.default_rng(1))
+            if direction in ("forward", "back"):
+                assert isinstance(push, ApproachPush)
+                continue
+            assert isinstance(push, SwingPush) and push.sign == (1.0 if direction == "left" else -1.0)
+            env.reset(5)
+            start = env.physics.tool_pos
+            for _ in range(push.steps):
+                env.step(np.r_[push(), 0.0])
+            moved = env.physics.tool_pos - start
+            assert moved[1] * push.sign > 0.08 and abs(moved[2]) < 0.02 and moved[0] < 0  # an arc: sideways, and back
+        assert _approach_push(env, block, np.random.default_rng(0), cfg) is not None  # no swing stream: straight
+
+
 @pytest.mark.parametrize("carried", [False, True])
 def test_a_recovery_episode_starts_after_an_empty_grasp_and_is_labelled_with_the_re_grasp(carried: bool):
     """Real physics: the unrecorded lead-in aims beside the block, closes on nothing (and carries

@@ -272,6 +272,7 @@ def collect(
     seed_base: Annotated[int, typer.Option(help="First demonstration seed (use a new base for an extra dataset).")] = 1_000_000,
     push_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that start with an approach push toward the expert's block.")] = 0.0,
     push_descent: Annotated[float, typer.Option(help="Largest descent speed of a push, as a fraction of its horizontal speed (drawn uniformly from 0..this; 0 keeps pushes level).")] = 0.0,
+    swing_prob: Annotated[float, typer.Option(help="Share of the pushes toward a block left or right of the tool that turn the base joint alone (the arc a sideways w = 2 steering chunk makes).")] = 0.0,
     miss_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that record the recovery from a deliberately missed grasp (the miss itself is not recorded).")] = 0.0,
     shard_episodes: Annotated[int, typer.Option(help="Episodes per shard (one LeRobot dataset each; an interruption loses at most one).")] = 200,
 ) -> None:
@@ -282,7 +283,7 @@ def collect(
               "drawer": drawer, "sponge_swap": sponge_swap}
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
                         workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
-                        push_prob=push_prob, push_descent=(0.0, push_descent), miss_prob=miss_prob,
+                        push_prob=push_prob, push_descent=(0.0, push_descent), swing_prob=swing_prob, miss_prob=miss_prob,
                         shard_episodes=shard_episodes)
     stop = threading.Event()
     on_stop_signals(stop.set)  # finalise the dataset with what was kept, instead of dying mid-write

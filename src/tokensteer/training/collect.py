@@ -64,6 +64,12 @@ class CollectConfig:
     """Uniform range of the push's descent speed as a fraction of its horizontal speed. A steered
     second descends as the policy completes the chunk (17.5 cm forward, 23 cm down, run 7), so
     pushed states that descend too teach what to do from there; 0 keeps pushes level."""
+    swing_prob: float = 0.0
+    """Share of the pushes toward a block beside the start (left or right) that are a *swing*: the
+    base joint alone turning toward it (`swing_speed`), as a w = 2 sideways steering chunk mostly is —
+    an arc that also swings the tool back — instead of a straight tool velocity."""
+    swing_speed: tuple[float, float] = (0.2, 0.45)
+    """Uniform range of the swing's base-joint action (fraction of its velocity limit, 2.175 rad/s)."""
     miss_prob: float = 0.0
     """Fraction of block-task episodes that are a *recovery*: an unrecorded lead-in where the
     expert aims `miss_offset` beside its block, closes on nothing and lifts (and, for a
@@ -94,11 +100,11 @@ class CollectConfig:
             raise ValueError("noise scales must be >= 0 and noise_corr in [0, 1)")
         if self.shard_episodes < 1:
             raise ValueError("shard_episodes must be >= 1")
-        if not (0 <= self.push_prob <= 1 and 0 <= self.miss_prob <= 1 and 0 <= self.miss_carry_prob <= 1):
-            raise ValueError("push_prob, miss_prob and miss_carry_prob must be within [0, 1]")
+        if not all(0 <= x <= 1 for x in (self.push_prob, self.swing_prob, self.miss_prob, self.miss_carry_prob)):
+            raise ValueError("push_prob, swing_prob, miss_prob and miss_carry_prob must be within [0, 1]")
         if not 0 <= self.miss_offset[0] <= self.miss_offset[1]:
             raise ValueError("miss_offset must be (low, high) with 0 <= low <= high")
-        for lo, hi in (self.push_speed, self.push_s, self.push_descent):
+        for lo, hi in (self.push_speed, self.push_s, self.push_descent, self.swing_speed):
             if not 0 <= lo <= hi:
                 raise ValueError("push ranges must be (low, high) with 0 <= low <= high")
 
@@ -155,7 +161,7 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
         return None  # the "miss" caught the block: not a recovery demonstration
     if miss is not None:
         expert = env.expert(block=block)  # a fresh expert: its first waypoint is the re-approach
-    push = None if miss else _approach_push(env, block, np.random.default_rng([seed, 11]), cfg)
+    push = None if miss else _approach_push(env, block, np.random.default_rng([seed, 11]), cfg, np.random.default_rng([seed, 17]))
     frame = env.frame()
     ext, wri, st, act, exe = [], [], [], [], []
     noise = np.zeros(7)
@@ -259,13 +265,32 @@ class ApproachPush:
                 "descent": round(self.descent, 3)}
 
 
-def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> ApproachPush | None:
+@dataclass
+class SwingPush:
+    """The base joint alone at a constant action toward a block beside the tool (`sign` +1: left)."""
+
+    sign: float
+    speed: float
+    steps: int
+
+    def __call__(self) -> np.ndarray:
+        return np.array([self.sign * self.speed, 0, 0, 0, 0, 0, 0], dtype=float)
+
+    def describe(self) -> dict:
+        return {"swing": self.sign, "speed": round(self.speed, 3), "steps": self.steps}
+
+
+def _approach_push(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig,
+                   swing_rng: np.random.Generator | None = None) -> ApproachPush | SwingPush | None:
     if block is None or rng.random() >= cfg.push_prob:
         return None
     speed = float(rng.uniform(*cfg.push_speed))
     steps = int(round(rng.uniform(*cfg.push_s) * FPS))
     # Drawn last, so level-push datasets recorded before this option are reproduced seed for seed.
     descent = float(rng.uniform(*cfg.push_descent)) if max(cfg.push_descent) > 0 else 0.0
+    to_block = env.physics.data.body(block).xpos[:2] - env.physics.tool_pos[:2]
+    if swing_rng is not None and abs(to_block[1]) > abs(to_block[0]) and swing_rng.random() < cfg.swing_prob:
+        return SwingPush(float(np.sign(to_block[1])), float(swing_rng.uniform(*cfg.swing_speed)), steps)
     return ApproachPush.toward(env, block, speed, steps, descent)
 
 
