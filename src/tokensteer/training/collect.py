@@ -76,7 +76,8 @@ class CollectConfig:
     `miss_carry_prob` share, carries the empty gripper to the bowl and opens it); the recording
     starts there, so the labels show the re-grasp. Such an episode has no approach push."""
     miss_offset: tuple[float, float] = (0.025, 0.045)
-    """Uniform range of the miss's distance from the block's centre (m), in a random direction."""
+    """Uniform range of the miss's distance from the block's centre (m), along the block's x axis
+    (+-0.5 rad, either side)."""
     miss_carry_prob: float = 0.5
     max_steps: int | None = None
     """Step limit of an episode (default: the task's own)."""
@@ -154,13 +155,11 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     env.task.ee_path = [env.physics.tool_pos]
     sigma = float(rng.choice(cfg.noise))
     block = _chosen_block(env)
-    expert = env.expert(block=block) if block else env.expert()
     # Its own rng stream, so datasets recorded before this option are reproduced seed for seed.
     miss = missed_grasp(env, block, np.random.default_rng([seed, 13]), cfg)
-    if miss is not None and miss.get("grasped"):
+    if miss is not None and miss["grasped"]:
         return None  # the "miss" caught the block: not a recovery demonstration
-    if miss is not None:
-        expert = env.expert(block=block)  # a fresh expert: its first waypoint is the re-approach
+    expert = env.expert(block=block) if block else env.expert()  # after a miss, its first waypoint is the re-approach
     push = None if miss else _approach_push(env, block, np.random.default_rng([seed, 11]), cfg, np.random.default_rng([seed, 17]))
     frame = env.frame()
     ext, wri, st, act, exe = [], [], [], [], []
@@ -220,10 +219,9 @@ def missed_grasp(env, block: str | None, rng: np.random.Generator, cfg: CollectC
     while not lead_in.done and steps < 600:
         env.step(lead_in.act(env.physics), render=False)
         steps += 1
-    geoms = env.task.geoms[block]
     env.task.ee_path = [env.physics.tool_pos]
-    return {"distance": round(distance, 3), "angle": round(float(angle), 3), "carried": carry, "steps": steps,
-            "grasped": bool(env.physics.grasped(geoms) or env.success())}
+    return {"distance": round(distance, 3), "angle": round(angle, 3), "carried": carry, "steps": steps,
+            "grasped": bool(env.physics.grasped(env.task.geoms[block]) or env.success())}
 
 
 PUSH_FLOOR_Z = 0.10
