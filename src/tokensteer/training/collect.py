@@ -152,13 +152,13 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     q0 = robot.HOME_Q + rng.uniform(-cfg.pose_jitter, cfg.pose_jitter, 7)
     env.physics.set_arm(q0)
     mujoco.mj_forward(env.model, env.physics.data)
-    env.task.ee_path = [env.physics.tool_pos]
     sigma = float(rng.choice(cfg.noise))
     block = _chosen_block(env)
     # Its own rng stream, so datasets recorded before this option are reproduced seed for seed.
     miss = missed_grasp(env, block, np.random.default_rng([seed, 13]), cfg)
     if miss is not None and miss["grasped"]:
         return None  # the "miss" caught the block: not a recovery demonstration
+    env.task.ee_path = [env.physics.tool_pos]  # the recorded path starts here, after any lead-in
     expert = env.expert(block=block) if block else env.expert()  # after a miss, its first waypoint is the re-approach
     push = None if miss else _approach_push(env, block, np.random.default_rng([seed, 11]), cfg, np.random.default_rng([seed, 17]))
     frame = env.frame()
@@ -216,10 +216,9 @@ def missed_grasp(env, block: str | None, rng: np.random.Generator, cfg: CollectC
     if not carry:
         lead_in.waypoints = lead_in.waypoints[:5]  # above, down, close, lift: the empty lift
     steps = 0
-    while not lead_in.done and steps < 600:
+    while not lead_in.done and steps < env.task.max_steps:
         env.step(lead_in.act(env.physics), render=False)
         steps += 1
-    env.task.ee_path = [env.physics.tool_pos]
     return {"distance": round(distance, 3), "angle": round(angle, 3), "carried": carry, "steps": steps,
             "grasped": bool(env.physics.grasped(env.task.geoms[block]) or env.success())}
 
