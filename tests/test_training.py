@@ -162,6 +162,43 @@ def test_a_recovery_episode_starts_after_an_empty_grasp_and_is_labelled_with_the
             CollectConfig(root="unused", **bad)
 
 
+def test_a_steered_lead_in_is_the_policy_driving_toward_the_experts_block_with_the_experts_labels():
+    """The embedded policy drives the first second(s), steered toward the block the expert will
+    pick (the paper's protocol); every step is labelled by the expert, and the expert drives after."""
+    from tokensteer.training.collect import CollectConfig, _env, record_episode
+    from tokensteer_policy.settings import EMBEDDED_DIR
+
+    cfg = CollectConfig(root="unused", noise=(0.0,), steer_policy=EMBEDDED_DIR, steer_prob=1.0, steer_free_s=(0.5, 0.5))
+    ep = record_episode("block_bowl", 1000, cfg)
+    assert ep is not None and ep.info["push"] is None
+    lead = ep.info["lead"]
+    assert lead["steer"] == ep.info["picked_direction"] and lead["steps"] == round(1.5 * 15) and lead["chunks"] == 6
+    n = lead["steps"]
+    assert not np.allclose(ep.executed[:n], ep.action[:n], atol=1e-3)  # the policy ran, not the expert
+    np.testing.assert_allclose(ep.executed[n:], ep.action[n:])  # then the expert (no noise drawn here)
+    env = _env("block_bowl", cfg.image_size)
+    path = np.asarray(env.task.ee_path)
+    env.reset(1000)  # the same placement: where the block stood
+    to_block = env.physics.data.body(env.task.block_in[lead["steer"]]).xpos[:2] - path[0, :2]
+    moved = path[15, :2] - path[0, :2]  # the steered second
+    assert moved @ to_block / (np.linalg.norm(moved) * np.linalg.norm(to_block)) > 0.7 and np.linalg.norm(moved) > 0.05
+
+
+def test_a_lead_in_ends_at_an_invalid_chunk_and_needs_a_policy():
+    from types import SimpleNamespace
+
+    from tokensteer.training.collect import CollectConfig, SteeredLeadIn
+
+    invalid = SimpleNamespace(chunk=SimpleNamespace(valid=False))
+    runner = SimpleNamespace(infer=lambda *a: invalid, cfg=SimpleNamespace(execute=4))
+    lead = SteeredLeadIn(runner, "left", steps=30)
+    assert lead(None, None, 3) is None and lead.steps == 3 and lead(None, None, 4) is None
+    with pytest.raises(ValueError, match="steer_policy"):
+        CollectConfig(root="unused", steer_prob=0.5)
+    with pytest.raises(FileNotFoundError, match="checkpoint"):
+        CollectConfig(root="unused", steer_policy=Path("/nonexistent"), steer_prob=0.5)
+
+
 def test_expert_demonstrations_approach_level_first():
     """The expert's first third of a second toward any block is a level transit (what a steering chunk looks like)."""
     from tokensteer.training.diagnose import expert_first_chunk

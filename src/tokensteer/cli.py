@@ -274,6 +274,8 @@ def collect(
     push_descent: Annotated[float, typer.Option(help="Largest descent speed of a push, as a fraction of its horizontal speed (drawn uniformly from 0..this; 0 keeps pushes level).")] = 0.0,
     swing_prob: Annotated[float, typer.Option(help="Share of the pushes toward a block left or right of the tool that turn the base joint alone (the arc a sideways w = 2 steering chunk makes).")] = 0.0,
     miss_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that record the recovery from a deliberately missed grasp (the miss itself is not recorded).")] = 0.0,
+    steer_policy: Annotated[Optional[Path], typer.Option(help="Trained policy directory for steered lead-ins (DAgger): it drives first, steered toward the expert's block (w = 2, 1 m/s for 1 s), then free; the expert labels every step and drives the rest.")] = None,
+    steer_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes with a steered lead-in by --steer-policy.")] = 0.0,
     shard_episodes: Annotated[int, typer.Option(help="Episodes per shard (one LeRobot dataset each; an interruption loses at most one).")] = 200,
 ) -> None:
     """Record scripted-expert demonstrations (perturbed, relabelled) as LeRobot datasets; the same command resumes an interrupted run."""
@@ -284,7 +286,7 @@ def collect(
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
                         workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
                         push_prob=push_prob, push_descent=(0.0, push_descent), swing_prob=swing_prob, miss_prob=miss_prob,
-                        shard_episodes=shard_episodes)
+                        steer_policy=steer_policy, steer_prob=steer_prob, shard_episodes=shard_episodes)
     stop = threading.Event()
     on_stop_signals(stop.set)  # finalise the dataset with what was kept, instead of dying mid-write
     typer.echo(json.dumps(run_collect(cfg, report=typer.echo, stop=stop), indent=2))

@@ -79,6 +79,16 @@ class CollectConfig:
     """Uniform range of the miss's distance from the block's centre (m), along the block's x axis
     (+-0.5 rad, either side)."""
     miss_carry_prob: float = 0.5
+    steer_policy: Path | None = None
+    """A trained policy directory (what `train` writes as best/) for *steered lead-ins* (DAgger):
+    in a `steer_prob` share of the bowl-task episodes that policy drives first, steered toward the
+    expert's block at the paper's protocol (w = 2, b = 0, 1 m/s for 1 s, execute 4, greedy) and then
+    free for `steer_free_s` more, while the labels stay the expert's; the expert drives the rest.
+    The states a real steered second leaves (its arc, its completion of the forced tokens) are then
+    in the data, labelled with the steered block."""
+    steer_prob: float = 0.0
+    steer_free_s: tuple[float, float] = (0.0, 2.0)
+    """Uniform range of how long the policy drives on after its steered second (s)."""
     max_steps: int | None = None
     """Step limit of an episode (default: the task's own)."""
     workers: int = 1
@@ -101,11 +111,15 @@ class CollectConfig:
             raise ValueError("noise scales must be >= 0 and noise_corr in [0, 1)")
         if self.shard_episodes < 1:
             raise ValueError("shard_episodes must be >= 1")
-        if not all(0 <= x <= 1 for x in (self.push_prob, self.swing_prob, self.miss_prob, self.miss_carry_prob)):
-            raise ValueError("push_prob, swing_prob, miss_prob and miss_carry_prob must be within [0, 1]")
+        if not all(0 <= x <= 1 for x in (self.push_prob, self.swing_prob, self.miss_prob, self.miss_carry_prob, self.steer_prob)):
+            raise ValueError("push_prob, swing_prob, miss_prob, miss_carry_prob and steer_prob must be within [0, 1]")
+        if self.steer_prob > 0 and self.steer_policy is None:
+            raise ValueError("steer_prob > 0 needs steer_policy (a trained policy directory)")
+        if self.steer_policy is not None and not (Path(self.steer_policy) / "checkpoint").is_dir():
+            raise FileNotFoundError(f"steer_policy {self.steer_policy} has no checkpoint/ (want what `train` writes as best/)")
         if not 0 <= self.miss_offset[0] <= self.miss_offset[1]:
             raise ValueError("miss_offset must be (low, high) with 0 <= low <= high")
-        for lo, hi in (self.push_speed, self.push_s, self.push_descent, self.swing_speed):
+        for lo, hi in (self.push_speed, self.push_s, self.push_descent, self.swing_speed, self.steer_free_s):
             if not 0 <= lo <= hi:
                 raise ValueError("push ranges must be (low, high) with 0 <= low <= high")
 
@@ -160,7 +174,9 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
         return None  # the "miss" caught the block: not a recovery demonstration
     env.task.ee_path = [env.physics.tool_pos]  # the recorded path starts here, after any lead-in
     expert = env.expert(block=block) if block else env.expert()  # after a miss, its first waypoint is the re-approach
-    push = None if miss else _approach_push(env, block, np.random.default_rng([seed, 11]), cfg, np.random.default_rng([seed, 17]))
+    lead = None if miss else steered_lead_in(env, block, np.random.default_rng([seed, 19]), cfg)
+    push = None if (miss or lead) else _approach_push(env, block, np.random.default_rng([seed, 11]), cfg,
+                                                      np.random.default_rng([seed, 17]))
     frame = env.frame()
     ext, wri, st, act, exe = [], [], [], [], []
     noise = np.zeros(7)
@@ -169,8 +185,11 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     for step in range(cfg.max_steps or env.task.max_steps):
         a = np.asarray(expert.act(env.physics), dtype=np.float64)
         noise = cfg.noise_corr * noise + k * sigma * rng.standard_normal(7)
-        executed = a.copy()
-        executed[:7] = np.clip((push() if push and step < push.steps else a[:7]) + noise, -0.99, 0.99)
+        # the lead-in policy's own action, gripper included and no noise added; else the expert's (or the push's) + noise
+        executed = lead(env, frame, step) if lead is not None else None
+        if executed is None:
+            executed = a.copy()
+            executed[:7] = np.clip((push() if push and step < push.steps else a[:7]) + noise, -0.99, 0.99)
         ext.append(frame.exterior)
         wri.append(frame.wrist)
         st.append(state_vector(frame))
@@ -185,7 +204,8 @@ def record_episode(task: str, seed: int, cfg: CollectConfig) -> Episode | None:
     if not ok:
         return None
     info = {k: v for k, v in env.info().items()}
-    info.update(noise=sigma, steps=len(act), push=push.describe() if push else None, miss=miss)
+    info.update(noise=sigma, steps=len(act), push=push.describe() if push else None, miss=miss,
+                lead=lead.describe() if lead else None)
     return Episode(task, seed, env.instruction, np.stack(ext), np.stack(wri), np.stack(st), np.stack(act), np.stack(exe), info)
 
 
@@ -221,6 +241,56 @@ def missed_grasp(env, block: str | None, rng: np.random.Generator, cfg: CollectC
         steps += 1
     return {"distance": round(distance, 3), "angle": round(angle, 3), "carried": carry, "steps": steps,
             "grasped": bool(env.physics.grasped(env.task.geoms[block]) or env.success())}
+
+
+_RUNNERS: dict = {}
+
+
+def steered_lead_in(env, block: str | None, rng: np.random.Generator, cfg: CollectConfig) -> "SteeredLeadIn | None":
+    """With probability `cfg.steer_prob`, a lead-in by `cfg.steer_policy` steered toward `block`."""
+    direction = getattr(env.task, "direction_of", {}).get(block) if block else None
+    if direction is None or cfg.steer_policy is None or rng.random() >= cfg.steer_prob:
+        return None
+    from .evaluate import EvalConfig, Runner
+
+    key = str(cfg.steer_policy)
+    if key not in _RUNNERS:  # one policy per worker process, loaded on its first lead-in
+        _RUNNERS[key] = Runner(EvalConfig(checkpoint=Path(cfg.steer_policy), steer_seeds=0))
+    runner = _RUNNERS[key]
+    steps = int(round((runner.cfg.steer_s + rng.uniform(*cfg.steer_free_s)) * FPS))
+    return SteeredLeadIn(runner, direction, steps)
+
+
+@dataclass
+class SteeredLeadIn:
+    """The trained policy driving, closed loop, for `steps` steps: steered toward `direction` for
+    its runner's first `steer_s` seconds, free after. An invalid chunk ends the lead-in (the expert
+    takes over at once): what is recorded is only ever a chunk the policy would run."""
+
+    runner: object
+    """A `tokensteer.training.evaluate.Runner`."""
+    direction: str
+    steps: int
+    chunks: int = 0
+    queue: list = field(default_factory=list)
+
+    def __call__(self, env, frame, step: int) -> np.ndarray | None:
+        """The action to run at `step`; None once the lead-in has ended."""
+        from tokensteer_policy.decoder import GREEDY
+
+        if step >= self.steps:
+            return None
+        if not self.queue:
+            inference = self.runner.infer(env, frame, step, self.direction, self.chunks, GREEDY)
+            self.chunks += 1
+            if not inference.chunk.valid:
+                self.steps = step
+                return None
+            self.queue = list(inference.chunk.actions[: self.runner.cfg.execute])
+        return np.clip(np.asarray(self.queue.pop(0), dtype=np.float64), -1.0, 1.0)  # as the DROID runtime clips
+
+    def describe(self) -> dict:
+        return {"steer": self.direction, "steps": self.steps, "chunks": self.chunks}
 
 
 PUSH_FLOOR_Z = 0.10

@@ -135,6 +135,17 @@ class Runner:
                                   float(env.physics.gripper_cmd), self.steer_spec)
         return encode_chunk(chunk, self.steer_spec).tolist()
 
+    def steering(self, steer: str | None, step: int) -> bool:
+        return steer is not None and step / CONTROL_HZ < self.cfg.steer_s
+
+    def infer(self, env, frame, step: int, steer: str | None, chunk_index: int, sampling):
+        """One decode at `step` of an episode: steered toward the block in direction `steer` while
+        `step` is within the first `steer_s` seconds (the paper's protocol), free otherwise."""
+        steering = self.steering(steer, step)
+        ids = self.steering_ids(steer, env) if steering else []
+        return self.engine.infer(self.observation(env, frame, step), ids, b=self.cfg.b if steering else 0,
+                                 w=self.cfg.w if steering else 0, chunk_index=chunk_index, rule=self.rule, sampling=sampling)
+
     def episode(self, task: str, seed: int, instruction: str | None = None, steer: str | None = None,
                 prelude: Callable[[Any], Any] | None = None) -> dict[str, Any]:
         """One closed-loop episode; `prelude(env) -> frame`, if given, moves the robot after the reset
@@ -159,13 +170,10 @@ class Runner:
         success = False
         max_steps = cfg.max_steps or env.task.max_steps
         while step < max_steps:
-            steering = steer is not None and step / CONTROL_HZ < cfg.steer_s
-            ids = self.steering_ids(steer, env) if steering else []
-            inference = self.engine.infer(self.observation(env, frame, step), ids, b=cfg.b if steering else 0,
-                                          w=cfg.w if steering else 0, chunk_index=chunks, rule=self.rule, sampling=sampling)
+            inference = self.infer(env, frame, step, steer, chunks, sampling)
             r, dec = inference.result, inference.chunk
             chunks += 1
-            steered_chunks += steering
+            steered_chunks += self.steering(steer, step)
             decode_ms.append(r.total_ms)
             n_tokens.append(len(r.action_fast_ids))
             steered_tokens += int(r.forced.sum())
