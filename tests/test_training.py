@@ -42,6 +42,14 @@ def test_scheduler_never_over_asks():
     assert len({j[1] for j in jobs[:3]}) == 3
 
 
+def test_steered_jobs_start_at_the_steer_seed_base():
+    from tokensteer.training.evaluate import EvalConfig, jobs
+
+    for base in (10_000, 50_000):
+        todo = jobs(EvalConfig(checkpoint=Path("unused"), seeds=0, steer_seeds=2, steer_seed_base=base, tasks=()))
+        assert [(j[2], j[4]) for j in todo] == [(base + s, d) for d in ("forward", "back", "left", "right") for s in (0, 1)]
+
+
 def test_summary_counts_sir_and_modes():
     from tokensteer.training.evaluate import summarise
 

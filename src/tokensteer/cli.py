@@ -329,6 +329,7 @@ def eval_(
     checkpoint: Annotated[Optional[Path], typer.Option(help="Trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/); default: the embedded policy.")] = None,
     seeds: Annotated[int, typer.Option(help="Held-out seeds per task (language_blocks: split over its instructions).")] = 40,
     steer_seeds: Annotated[int, typer.Option(help="Steered block_bowl seeds per direction (0: none).")] = 20,
+    steer_seed_base: Annotated[int, typer.Option(help="First steered seed (fresh seeds confirm a checkpoint picked on the usual 10000..).")] = 10_000,
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks for autonomous runs.")] = "block_bowl,language_blocks,scattered_blocks",
     language_seeds: Annotated[Optional[int], typer.Option(help="Seeds per language_blocks instruction.")] = None,
     execute: Annotated[int, typer.Option(help="Actions executed per chunk.")] = 4,
@@ -352,7 +353,7 @@ def eval_(
 
     from tokensteer_policy.settings import EMBEDDED_DIR
 
-    cfg = EvalConfig(checkpoint=checkpoint or EMBEDDED_DIR, seeds=seeds, steer_seeds=steer_seeds,
+    cfg = EvalConfig(checkpoint=checkpoint or EMBEDDED_DIR, seeds=seeds, steer_seeds=steer_seeds, steer_seed_base=steer_seed_base,
                      tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), language_seeds=language_seeds,
                      execute=execute, max_steps=max_steps, grammar=grammar, sampling="sample" if sample else "greedy",
                      temperature=temperature, top_p=top_p, sample_first=sample_first, sample_chunks=sample_chunks,

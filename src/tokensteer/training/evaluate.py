@@ -33,6 +33,9 @@ class EvalConfig:
     """Held-out seeds 0..seeds-1 per (task, instruction) for autonomous runs."""
     steer_seeds: int = 20
     """Seeds per direction for steered block_bowl runs (0 to skip)."""
+    steer_seed_base: int = 10_000
+    """First steered seed (offset from the autonomous ones); another base gives fresh seeds to confirm
+    a checkpoint chosen on the usual ones."""
     tasks: tuple[str, ...] = ("block_bowl", "language_blocks", "scattered_blocks")
     language_seeds: int | None = None
     """Seeds per language_blocks instruction (default: seeds // 4)."""
@@ -269,7 +272,7 @@ def jobs(cfg: EvalConfig) -> list[tuple]:
         # steered seeds are offset so they do not reuse the autonomous ones
         from tokensteer_sim.tasks.blocks import DIRECTIONS
 
-        out += [(cfg, "block_bowl", 10_000 + s, None, d) for d in DIRECTIONS for s in range(cfg.steer_seeds)]
+        out += [(cfg, "block_bowl", cfg.steer_seed_base + s, None, d) for d in DIRECTIONS for s in range(cfg.steer_seeds)]
     return out
 
 
