@@ -276,6 +276,7 @@ def collect(
     miss_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes that record the recovery from a deliberately missed grasp (the miss itself is not recorded).")] = 0.0,
     steer_policy: Annotated[Optional[Path], typer.Option(help="Trained policy directory for steered lead-ins (DAgger): it drives first, steered toward the expert's block (w = 2, 1 m/s for 1 s), then free; the expert labels every step and drives the rest.")] = None,
     steer_prob: Annotated[float, typer.Option(help="Fraction of bowl-task episodes with a steered lead-in by --steer-policy.")] = 0.0,
+    steer_free_s: Annotated[float, typer.Option(help="Longest the lead-in policy drives on, free, after its steered second (drawn uniformly from 0..this).")] = 2.0,
     shard_episodes: Annotated[int, typer.Option(help="Episodes per shard (one LeRobot dataset each; an interruption loses at most one).")] = 200,
 ) -> None:
     """Record scripted-expert demonstrations (perturbed, relabelled) as LeRobot datasets; the same command resumes an interrupted run."""
@@ -286,7 +287,8 @@ def collect(
     cfg = CollectConfig(root=root, episodes={k: v for k, v in counts.items() if v > 0}, image_size=image_size,
                         workers=workers, time_budget_s=None if minutes is None else minutes * 60, seed_base=seed_base,
                         push_prob=push_prob, push_descent=(0.0, push_descent), swing_prob=swing_prob, miss_prob=miss_prob,
-                        steer_policy=steer_policy, steer_prob=steer_prob, shard_episodes=shard_episodes)
+                        steer_policy=steer_policy, steer_prob=steer_prob, steer_free_s=(0.0, steer_free_s),
+                        shard_episodes=shard_episodes)
     stop = threading.Event()
     on_stop_signals(stop.set)  # finalise the dataset with what was kept, instead of dying mid-write
     typer.echo(json.dumps(run_collect(cfg, report=typer.echo, stop=stop), indent=2))
