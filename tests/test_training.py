@@ -207,6 +207,20 @@ def test_a_lead_in_ends_at_an_invalid_chunk_and_needs_a_policy():
         CollectConfig(root="unused", steer_policy=Path("/nonexistent"), steer_prob=0.5)
 
 
+def test_a_collection_with_lead_ins_resumes_only_with_the_same_policy_weights(tmp_path):
+    from tokensteer.training.collect import CollectConfig, _resume
+
+    policy = tmp_path / "policy"
+    (policy / "checkpoint").mkdir(parents=True)
+    (policy / "checkpoint" / "model.safetensors").write_bytes(b"weights one")
+    cfg = CollectConfig(root=tmp_path / "demos", steer_policy=policy, steer_prob=0.5)
+    _resume(cfg, report=lambda _: None)
+    _resume(cfg, report=lambda _: None)  # the same weights: resumes
+    (policy / "checkpoint" / "model.safetensors").write_bytes(b"weights two")  # retrained in place
+    with pytest.raises(ValueError, match="steer_policy_weights_sha256"):
+        _resume(cfg, report=lambda _: None)
+
+
 def test_expert_demonstrations_approach_level_first():
     """The expert's first third of a second toward any block is a level transit (what a steering chunk looks like)."""
     from tokensteer.training.diagnose import expert_first_chunk

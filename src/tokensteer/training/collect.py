@@ -411,7 +411,13 @@ def dataset_roots(root: str | Path) -> list[Path]:
 
 
 def _shaping_config(cfg: CollectConfig) -> dict:
-    return {k: v for k, v in json.loads(json.dumps(asdict(cfg), default=str)).items() if k not in _RESUMABLE}
+    shaping = {k: v for k, v in json.loads(json.dumps(asdict(cfg), default=str)).items() if k not in _RESUMABLE}
+    if cfg.steer_policy is not None:  # the lead-in policy's weights shape the data, not only its path
+        import hashlib
+
+        weights = Path(cfg.steer_policy) / "checkpoint" / "model.safetensors"
+        shaping["steer_policy_weights_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()
+    return shaping
 
 
 def _resume(cfg: CollectConfig, report) -> tuple[dict[str, int], dict[str, int], int]:
