@@ -56,7 +56,8 @@ class DiagnoseConfig:
     """Steering speed (m/s) of the kinematics steering tokens."""
     execute: int = 4
     max_steps: int = 300
-    image_size: int = 64
+    image_size: int | None = None
+    """Default: the checkpoint's own resolution."""
     workers: int = 1
     out: Path | None = None
 

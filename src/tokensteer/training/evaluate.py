@@ -57,7 +57,8 @@ class EvalConfig:
     """Steering rule, in SteeringRule's text form: `fixed`, `soft:beta=4,sigma=4`, `adaptive[:tau=0.5]` (docs/policy.md)."""
     magnitude: float = 1.0
     steer_s: float = 1.0
-    image_size: int = 64
+    image_size: int | None = None
+    """Square camera resolution; default: the checkpoint's own (`image_resolution`), else 64."""
     workers: int = 1
     out: Path | None = None
     """Where to write eval.json (and per-episode rows)."""
@@ -121,7 +122,8 @@ class Runner:
         from tokensteer_sim.env import SimEnv
 
         if task not in self.envs:
-            self.envs[task] = SimEnv(task, self.cfg.image_size, self.cfg.image_size, render=True)
+            side = self.cfg.image_size or (self.engine.image_size or (64, 64))[0]
+            self.envs[task] = SimEnv(task, side, side, render=True)
         return self.envs[task]
 
     def observation(self, env, frame, step: int):

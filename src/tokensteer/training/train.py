@@ -70,7 +70,9 @@ class TrainConfig:
     threads: int = 1
     init_from: Path | None = None
     """Warm start: a trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/) whose
-    weights, tokenizers and statistics are reused (new data is tokenised with the same FAST vocabulary)."""
+    weights, tokenizers and statistics are reused (new data is tokenised with the same FAST vocabulary).
+    Its images may have another size and `patch_size` another value: the patch kernel and position
+    embedding are resampled (`transplant.py`); every other shape must match."""
     time_budget_s: float | None = None
     """Stop (saving everything) after this much wall time in this invocation."""
 
@@ -320,8 +322,10 @@ def _load_policy_files(cfg: TrainConfig, out: Path, image_size: int, warm_from: 
     if warm_from is not None:
         from tokensteer_policy.lerobot_backend import load_policy
 
+        from .transplant import transplant
+
         init_policy = load_policy(warm_from / "checkpoint", out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, device="cpu")
-        policy.load_state_dict(init_policy.state_dict(), strict=True)
+        transplant(policy, init_policy.state_dict(), report)  # equal shapes copied; a new image geometry resampled
         report(f"[train] warm start from {warm_from}")
     return policy, arch, fast
 
