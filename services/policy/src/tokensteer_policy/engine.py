@@ -22,8 +22,9 @@ from .decoder import DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from .steering import TokenCoefficients
-from .settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS, PolicySettings
-from .tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR, build_tiny_checkpoint, read_arch
+from .policy_dir import LEROBOT_NORMALIZER_GLOB, PolicyDir, lerobot_normalizer_files, read_arch, stats_file as stats_path
+from .settings import EMBEDDED_EXECUTE_STEPS, PolicySettings
+from .tiny import build_tiny_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -33,16 +34,16 @@ _MODES = {"QUANTILES": "quantile", "MEAN_STD": "mean_std", "IDENTITY": "identity
 
 def read_stats(checkpoint: Path, stats_file: Path | None = None) -> dict[str, dict[str, np.ndarray]]:
     """`{feature: {stat: array}}` from our stats.json or LeRobot's saved normaliser state."""
-    path = stats_file or checkpoint / STATS_FILE
+    path = stats_file or stats_path(checkpoint)
     if path.is_file():
         raw = json.loads(path.read_text())
         return {f: {k: np.asarray(v, dtype=np.float64) for k, v in s.items()} for f, s in raw.items()}
     from safetensors.numpy import load_file
 
-    found = sorted(checkpoint.glob("policy_preprocessor_step_*normalizer_processor.safetensors"))
+    found = lerobot_normalizer_files(checkpoint)
     if not found:
-        raise CheckpointError(f"no normalisation stats in {checkpoint} ({STATS_FILE} or LeRobot's "
-                              "policy_preprocessor_step_*_normalizer_processor.safetensors); set stats_file")
+        raise CheckpointError(f"no normalisation stats in {checkpoint} ({stats_path(checkpoint).name} or LeRobot's "
+                              f"{LEROBOT_NORMALIZER_GLOB}); set stats_file")
     out: dict[str, dict[str, np.ndarray]] = {}
     for key, value in load_file(str(found[0])).items():
         feature, _, stat = key.rpartition(".")
@@ -137,19 +138,15 @@ class PolicyEngine:
 
     @classmethod
     def from_settings(cls, s: PolicySettings) -> PolicyEngine:
+        tiny_root = None
         if s.backend == "tiny":
             if s.tiny_dir:
-                root = Path(s.tiny_dir)
-                if not (root / "checkpoint" / "model.safetensors").is_file():
-                    build_tiny_checkpoint(root, seed=s.tiny_seed)
+                tiny_root = Path(s.tiny_dir)
+                if not PolicyDir(tiny_root).weights.is_file():
+                    build_tiny_checkpoint(tiny_root, seed=s.tiny_seed)
             else:  # deterministic per seed, so built once and cached (~10 s on a laptop CPU)
-                root = cached_build(f"tiny-policy-seed{s.tiny_seed}-v1", lambda d: build_tiny_checkpoint(d, seed=s.tiny_seed))
-            ckpt_dir = root / "checkpoint"
-            text_dir, fast_dir = root / TEXT_TOKENIZER_DIR, root / FAST_TOKENIZER_DIR
-        else:
-            ckpt_dir = EMBEDDED_DIR / "checkpoint" if s.backend == "embedded" else Path(s.checkpoint)
-            text_dir = s.text_tokenizer or ckpt_dir.parent / TEXT_TOKENIZER_DIR
-            fast_dir = s.fast_tokenizer or ckpt_dir.parent / FAST_TOKENIZER_DIR
+                tiny_root = cached_build(f"tiny-policy-seed{s.tiny_seed}-v1", lambda d: build_tiny_checkpoint(d, seed=s.tiny_seed))
+        ckpt_dir, text_dir, fast_dir = s.files(tiny_root)
         policy = load_policy(ckpt_dir, text_dir, fast_dir, device=s.device, dtype=s.dtype)
         stats = read_stats(ckpt_dir, s.stats_file)
         mapping = {str(k): getattr(v, "name", str(v)) for k, v in policy.config.normalization_mapping.items()}

@@ -26,7 +26,8 @@ from tokensteer_proto.normalize import Normalizer
 from tokensteer_proto.robot import state_vector
 
 from .model import Vocab
-from .tiny import SKIP_TOKENS, architecture, read_arch
+from .policy_dir import CONFIG_FILE, WEIGHTS_FILE, read_arch, weights_file
+from .tiny import SKIP_TOKENS, architecture
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +72,7 @@ def load_policy(checkpoint: str | Path, text_tokenizer: str | Path, fast_tokeniz
     from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy
 
     ckpt = Path(checkpoint)
-    for name in ("config.json", "model.safetensors"):
+    for name in (CONFIG_FILE, WEIGHTS_FILE):
         if not (ckpt / name).is_file():
             raise CheckpointError(f"checkpoint {ckpt} has no {name}")
     for what, path in (("text tokenizer", text_tokenizer), ("FAST tokenizer", fast_tokenizer)):
@@ -90,7 +91,7 @@ def load_policy(checkpoint: str | Path, text_tokenizer: str | Path, fast_tokeniz
         cfg.n_action_steps = cfg.chunk_size
     with architecture(read_arch(ckpt)):
         policy = PI0FastPolicy.from_pretrained(ckpt, config=cfg, local_files_only=True)
-    verify_weights(policy, ckpt / "model.safetensors")
+    verify_weights(policy, weights_file(ckpt))
     policy.eval()
     return policy
 

@@ -10,9 +10,8 @@ from pydantic import Field, model_validator
 from tokensteer_proto.messages import MAX_HORIZON, MAX_TOKENS, SteeringRule
 from tokensteer_proto.settings import ServiceSettings
 
+from .policy_dir import PolicyDir, config_file
 
-EMBEDDED_DIR = Path(__file__).resolve().parent / "embedded"
-"""The shipped policy: `checkpoint/`, `text_tokenizer/`, `fast_tokenizer/` (docs/embedded-policy.md)."""
 EMBEDDED_EXECUTE_STEPS = 4
 """Actions of each chunk the embedded policy runs open loop: 67.5 % block_bowl success at 4, 27.5 % at 8."""
 
@@ -21,15 +20,21 @@ class PolicySettings(ServiceSettings):
     """Which model to serve, on what device, and how to decode."""
 
     backend: Literal["embedded", "tiny", "checkpoint"] = "embedded"
-    """`embedded`: the small π0-FAST this project trained in its sim and ships (`EMBEDDED_DIR`);
-    `tiny`: a randomly initialised tiny π0-FAST built locally (tests); `checkpoint`: a
-    LeRobot-format π0-FAST directory (`checkpoint`, `text_tokenizer`, `fast_tokenizer`)."""
+    """`embedded`: the small π0-FAST this project trained in its sim and ships
+    (`PolicyDir.embedded()`); `tiny`: a randomly initialised tiny π0-FAST built locally (tests);
+    `checkpoint`: a LeRobot-format π0-FAST, as a policy directory (`policy_dir`) or as a checkpoint
+    directory (`checkpoint`) with its tokenizers."""
+    policy_dir: Path | None = None
+    """With backend=checkpoint: a policy directory (`PolicyDir`: checkpoint/, text_tokenizer/,
+    fast_tokenizer/, as `tokensteer train` writes best/)."""
     checkpoint: Path | None = None
-    """LeRobot checkpoint directory holding config.json + model.safetensors (+ stats)."""
+    """LeRobot checkpoint directory holding config.json + model.safetensors (+ stats); default:
+    `policy_dir`'s."""
     text_tokenizer: Path | None = None
-    """Local PaliGemma-compatible text tokenizer directory (default: <checkpoint>/../text_tokenizer)."""
+    """Local PaliGemma-compatible text tokenizer directory (default: the policy directory's, else
+    the one beside `checkpoint`)."""
     fast_tokenizer: Path | None = None
-    """Local FAST processor directory (default: <checkpoint>/../fast_tokenizer)."""
+    """Local FAST processor directory (default: the policy directory's, else the one beside `checkpoint`)."""
     stats_file: Path | None = None
     """Normalisation stats (JSON {"action": {"q01": ...}, "observation.state": {...}}); default: found in the checkpoint."""
     tiny_dir: Path | None = None
@@ -91,8 +96,25 @@ class PolicySettings(ServiceSettings):
     @model_validator(mode="after")
     def _paths(self) -> "PolicySettings":
         if self.backend == "checkpoint":
-            if self.checkpoint is None:
-                raise ValueError("backend=checkpoint needs TOKENSTEER_CHECKPOINT (a LeRobot π0-FAST directory)")
-            if not (self.checkpoint / "config.json").is_file():
-                raise ValueError(f"checkpoint {self.checkpoint} has no config.json")
+            if self.checkpoint is None and self.policy_dir is None:
+                raise ValueError("backend=checkpoint needs TOKENSTEER_POLICY_DIR (a policy directory) or "
+                                 "TOKENSTEER_CHECKPOINT (a LeRobot π0-FAST checkpoint directory)")
+            config = config_file(self.files()[0])
+            if not config.is_file():
+                raise ValueError(f"checkpoint {config.parent} has no {config.name}")
         return self
+
+    def files(self, tiny_root: Path | None = None) -> tuple[Path, Path, Path]:
+        """(checkpoint, text tokenizer, FAST tokenizer) directories this backend loads (`tiny`:
+        those of the policy directory at `tiny_root`)."""
+        if self.backend == "tiny":
+            layout = PolicyDir(tiny_root or self.tiny_dir or Path())
+            return layout.checkpoint, layout.text_tokenizer, layout.fast_tokenizer
+        if self.backend == "embedded":
+            layout = PolicyDir.embedded()
+        elif self.policy_dir is not None:
+            layout = PolicyDir(self.policy_dir)
+        else:
+            layout = PolicyDir.around(self.checkpoint)
+        checkpoint = self.checkpoint if self.checkpoint is not None and self.backend == "checkpoint" else layout.checkpoint
+        return checkpoint, self.text_tokenizer or layout.text_tokenizer, self.fast_tokenizer or layout.fast_tokenizer
