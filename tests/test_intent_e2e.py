@@ -24,9 +24,11 @@ import zenoh
 
 from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import DirectionIntent, RawIntentSample
+from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent, RawIntentSample
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.testing import LAG_S, service_env, wait_alive
+
+pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
 
 pytest.importorskip("tokensteer_intent")
 pytest.importorskip("tokensteer_plugin_neural_replay")
@@ -177,7 +179,9 @@ def test_replayed_neural_recording_becomes_direction_intents(router, namespace, 
     assert len(raws) >= len(rec.t) * 0.9
     # the reaches come out, in order, as the intended directions
     reaches = [rec.labels[i] for i in range(1, len(rec.labels)) if rec.labels[i] != "rest" and rec.labels[i - 1] == "rest"]
-    activations = [m.direction for i, (_, m) in enumerate(dirs) if m.active and (i == 0 or not dirs[i - 1][1].active)]
+    # a decoded velocity steers along its own vector (output "auto"); its nearest named direction
+    nearest = lambda v: max(DIRECTION_VECTORS, key=lambda n: float(np.dot(DIRECTION_VECTORS[n], v)))  # noqa: E731
+    activations = [nearest(m.vector) for i, (_, m) in enumerate(dirs) if m.active and (i == 0 or not dirs[i - 1][1].active)]
     assert activations == reaches, (activations, reaches)
     assert not dirs[-1][1].active
     # latency: receive time of each direction message - source stamp of the newest raw sample before it
@@ -189,7 +193,7 @@ def test_replayed_neural_recording_becomes_direction_intents(router, namespace, 
             newest = m.source_stamp
         elif newest is not None:
             lat_all.append(t - newest)
-            key = (m.active, m.direction)
+            key = (m.active, nearest(m.vector) if m.active else None)
             if key != prev_key:
                 lat_change.append(t - newest)
             prev_key = key

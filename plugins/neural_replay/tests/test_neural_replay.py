@@ -14,12 +14,17 @@ from tokensteer_plugin_neural_replay import NeuralReplayPlugin
 from tokensteer_plugin_neural_replay.generate import GeneratorSettings, generate
 from tokensteer_plugin_neural_replay.recording import Recording, load, save
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import RawIntentSample
+from tokensteer_proto.messages import DIRECTION_VECTORS, RawIntentSample
 
 
 @pytest.fixture(scope="module")
 def recording() -> Recording:
     return generate(GeneratorSettings(seed=0), n_reaches=12, rest_s_total=70.0)
+
+
+def nearest(vector) -> str:
+    """The named direction closest to a steering vector (itself, under named output)."""
+    return max(DIRECTION_VECTORS, key=lambda name: float(np.dot(DIRECTION_VECTORS[name], vector)))
 
 
 def score(rec: Recording, settings: FilterSettings) -> tuple[float, int, float]:
@@ -30,7 +35,7 @@ def score(rec: Recording, settings: FilterSettings) -> tuple[float, int, float]:
         sample = RawIntentSample(stamp=rec.t[i], seq=i, sender="t", source="nr", kind="continuous",
                                  velocity=rec.velocity[i], source_stamp=rec.t[i])
         state = gate.feed(sample, float(rec.t[i]))
-        out.append(state.direction if state.active else "rest")
+        out.append(nearest(state.vector) if state.active else "rest")
         if state.active and not prev and rec.labels[i] == "rest":
             false_activations += 1
         prev = state.active
@@ -52,8 +57,10 @@ def test_generated_recording_looks_like_a_decoder(recording):
     assert int(np.argmax(lags)) >= 1
 
 
-def test_filter_tracks_decoded_neural_intent(recording):
-    match, false_activations, rest_s = score(recording, FilterSettings())
+@pytest.mark.parametrize("output", ["auto", "named"])
+def test_filter_tracks_decoded_neural_intent(recording, output):
+    """Under either output the steering points the intended way (auto: the vector's nearest name)."""
+    match, false_activations, rest_s = score(recording, FilterSettings(output=output))
     print(f"\nmatch over active time {match:.3f}; false activations {false_activations} in {rest_s:.0f} s of rest")
     assert rest_s >= 60.0
     assert match >= 0.90

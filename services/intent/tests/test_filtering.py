@@ -62,7 +62,7 @@ def test_hysteresis_keeps_a_weakening_direction():
 
 
 def test_switch_needs_margin_and_dwell():
-    gate = DirectionGate(FilterSettings(dwell_s=0.1, switch_margin=0.2))
+    gate = DirectionGate(FilterSettings(dwell_s=0.1, switch_margin=0.2, output="named"))
     feed_const(gate, [1.0, 0.0, 0.0], 0.0, 0.5)
     # a diagonal that barely favours left: no switch (anti-flicker)
     states = feed_const(gate, [0.68, 0.73, 0.0], 0.5, 1.5)
@@ -144,7 +144,7 @@ def test_any_valid_stream_gives_valid_direction_messages():
     stream = st.lists(st.tuples(sample, st.floats(0.0, 0.7), st.sampled_from(["a", "b"])), max_size=60)
 
     @settings(max_examples=60, deadline=None)
-    @given(stream, st.sampled_from(["named", "vector"]))
+    @given(stream, st.sampled_from(["auto", "named", "vector"]))
     def run(items, output):
         pipe = IntentPipeline(FilterSettings(output=output))
         t = 0.0
@@ -166,3 +166,90 @@ def test_any_valid_stream_gives_valid_direction_messages():
                 assert not s.active or pipe.gates[d.source].state.active
 
     run()
+
+
+def _heading(deg: float, speed: float = 1.0) -> list[float]:
+    return [speed * math.cos(math.radians(deg)), speed * math.sin(math.radians(deg)), 0.0]
+
+
+def test_auto_output_keeps_a_continuous_vector_and_its_speed_and_names_discrete_input():
+    gate = DirectionGate(FilterSettings(dwell_s=0.0, magnitude=0.5))
+    s = feed_const(gate, _heading(30.0, 0.8), 0.0, 0.5)[-1][1]
+    assert s.active and s.direction is None
+    np.testing.assert_allclose(s.vector, _heading(30.0), atol=1e-3)
+    assert s.magnitude == pytest.approx(0.8 * 0.5, rel=0.02)  # normalized 0.8 of full speed at 0.5 m/s
+    d = gate.feed(raw("discrete", 0.6, direction="left"), 0.6)
+    assert d.direction == "left" and d.vector == (0.0, 1.0, 0.0) and d.magnitude == 0.5
+    named = DirectionGate(FilterSettings(dwell_s=0.0, output="named"))
+    s = feed_const(named, _heading(30.0, 0.8), 0.0, 0.5)[-1][1]
+    assert s.direction == "forward" and s.vector == (1.0, 0.0, 0.0) and s.magnitude == 0.5
+
+
+def test_vector_dwell_needs_a_steady_heading_not_a_steady_name():
+    # a noisy diagonal: the nearest name flips every sample, the heading stays within the cone
+    gate = DirectionGate(FilterSettings(dwell_s=0.2, dwell_cone_deg=30.0, measurement_noise=0.001))
+    states, t = [], 0.0
+    for i in range(30):
+        states.append((t, gate.feed(raw(t=t, velocity=_heading(45.0 + (8.0 if i % 2 else -8.0))), t)))
+        t += 0.02
+    first = next(t for t, s in states if s.active)
+    assert 0.2 - 1e-9 <= first <= 0.26
+    named = DirectionGate(FilterSettings(dwell_s=0.2, output="named", measurement_noise=0.001))
+    t = 0.0
+    for i in range(30):
+        assert not named.feed(raw(t=t, velocity=_heading(45.0 + (8.0 if i % 2 else -8.0))), t).active
+        t += 0.02
+    # a heading that swings wider than the cone keeps restarting the dwell: never active
+    swing = DirectionGate(FilterSettings(dwell_s=0.2, dwell_cone_deg=30.0, measurement_noise=0.001))
+    t = 0.0
+    for i in range(30):
+        assert not swing.feed(raw(t=t, velocity=_heading(0.0 if (i // 4) % 2 else 70.0)), t).active
+        t += 0.02
+
+
+def test_vector_hysteresis_and_reversal_through_rest():
+    gate = DirectionGate(FilterSettings(dwell_s=0.1, full_speed=1.0))
+    feed_const(gate, _heading(30.0), 0.0, 0.4)
+    assert gate.state.active
+    assert all(s.active for _, s in feed_const(gate, _heading(30.0, 0.4), 0.4, 1.0))  # between off and on
+    np.testing.assert_allclose(gate.state.vector, _heading(30.0), atol=1e-6)
+    # a reversal: the held heading is kept (or released at low speed) until the new one has dwelt
+    states = feed_const(gate, _heading(210.0), 1.0, 1.6)
+    cone = math.cos(math.radians(30.0))
+    for t, s in states:
+        if not s.active:
+            continue
+        old, new = np.dot(s.vector, _heading(30.0)), np.dot(s.vector, _heading(210.0))
+        assert old >= 1 - 1e-9 or (new >= cone and t - 1.0 >= 0.1 - 1e-9), (t, s)
+    assert "switched" in [s.reason for _, s in states] or "low-confidence" in [s.reason for _, s in states]
+    np.testing.assert_allclose(states[-1][1].vector, _heading(210.0), atol=1e-2)
+
+
+def test_a_fast_vector_stream_is_sent_on_real_turns_and_at_the_steady_rate():
+    pipe = IntentPipeline(FilterSettings(dwell_s=0.0, measurement_noise=0.001),
+                          OutputSettings(rate_hz=20, vector_step_deg=5.0))
+    sent, t = [], 0.0
+    for i in range(2000):  # 2 s at 1 kHz, turning 200 degrees a second
+        d = pipe.feed(raw(t=t, velocity=_heading(200.0 * t), source="lsl"), t)
+        if d is not None and d.state.active:
+            sent.append((t, d))
+        t += 0.001
+    # a message on every 5-degree turn (every 25 ms), never one per sample
+    assert 60 <= len(sent) <= 100, len(sent)
+    assert sum(d.changed for _, d in sent) >= 60
+    angles = np.degrees(np.unwrap([math.atan2(d.state.vector[1], d.state.vector[0]) for _, d in sent]))
+    assert np.max(np.diff(angles)) <= 5.0 + 0.5  # no message lags more than a step (plus a sample's turn)
+    # a steady heading: only the steady rate
+    steady, t = 0, 2.0
+    for i in range(1000):
+        steady += pipe.feed(raw(t=t, velocity=_heading(45.0), source="lsl"), t) is not None
+        t += 0.001
+    assert 18 <= steady <= 24
+
+
+def test_a_named_press_takes_over_from_a_vector_of_the_same_source():
+    gate = DirectionGate(FilterSettings(dwell_s=0.0))
+    feed_const(gate, _heading(30.0), 0.0, 0.3)
+    assert gate.state.active and gate.state.direction is None
+    s = gate.feed(raw("discrete", 0.4, direction="up"), 0.4)
+    assert s.active and s.direction == "up" and s.reason == "switched"

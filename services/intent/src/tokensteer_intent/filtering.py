@@ -45,13 +45,19 @@ class FilterSettings(BaseModel):
     """Cosine advantage a new named direction needs over the active one to take over (anti-flicker)."""
     timeout_s: float = Field(default=0.5, gt=0.0, le=60.0)
     """Release when a source has sent nothing for this long."""
-    output: Literal["named", "vector"] = "named"
-    """`named`: snap to the six directions. `vector`: steer along the filtered unit vector."""
+    output: Literal["auto", "named", "vector"] = "auto"
+    """`auto`: continuous input (a decoded velocity) steers along its filtered vector at its own
+    speed, discrete input (a key, a script) by its named direction. `named`: snap everything to
+    the six directions. `vector`: every source steers along its filtered unit vector."""
+    dwell_cone_deg: float = Field(default=30.0, gt=0.0, lt=90.0)
+    """Vector output: during the dwell the heading must stay within this angle of where it was
+    when the dwell began (the named output's equivalent is "the same named winner")."""
     screen_up: Literal["forward", "up"] = "forward"
     """Where a screen-frame cursor's +y goes in the base frame (its +x is always `right`)."""
     magnitude: float = Field(default=0.5, gt=0.0, le=2.0)
-    """Speed (m/s) for discrete and `normalized` input; `m/s` input and a press that names its
-    speed keep their own."""
+    """Speed (m/s) of discrete input and of `normalized` input under named output; under vector
+    output a `normalized` speed s steers at s * magnitude (1.0 = the decoder's full speed). `m/s`
+    input and a press that names its speed keep their own."""
     max_magnitude: float = Field(default=1.0, gt=0.0, le=2.0)
     """Upper bound on the magnitude of `m/s` input and of a press's own speed."""
 
@@ -129,7 +135,14 @@ class DirectionGate:
         self.last_received: float | None = None
         self._candidate: str | None = None
         self._candidate_since = 0.0
+        self._anchor: np.ndarray | None = None
+        """Vector output: the heading the running dwell started at."""
+        self._cone_cos = float(np.cos(np.radians(settings.dwell_cone_deg)))
         self.estimate = np.zeros(3)
+
+    def vector_output(self, kind: str) -> bool:
+        """Does a sample of this kind steer along its own vector (True) or a named direction?"""
+        return self.s.output == "vector" or (self.s.output == "auto" and kind == "continuous")
 
     def _named(self, unit: np.ndarray) -> tuple[str, np.ndarray]:
         cos = UNITS @ unit
@@ -137,7 +150,7 @@ class DirectionGate:
 
     def _reset(self, reason: str) -> GateState:
         self.kalman.reset()
-        self._candidate = None
+        self._candidate = self._anchor = None
         self.state = GateState(active=False, reason=reason)
         return self.state
 
@@ -161,23 +174,40 @@ class DirectionGate:
                 return self._settle(GateState(active=False, reason="rest"))
             unit = v / speed
             confidence = float(sample.confidence * min(1.0, speed / self.s.full_speed))
-            magnitude = min(speed, self.s.max_magnitude) if sample.units == "m/s" else self.s.magnitude
+            magnitude = self._speed(speed, sample.units, self.vector_output(sample.kind))
             dwell = self.s.dwell_s
-        return self._gate(unit, confidence, magnitude, dwell, stamp)
+        return self._gate(unit, confidence, magnitude, dwell, stamp, self.vector_output(sample.kind))
+
+    def _speed(self, speed: float, units: str, vector: bool) -> float:
+        """m/s to steer at for a filtered continuous speed in `units`."""
+        if units == "m/s":
+            return min(speed, self.s.max_magnitude)
+        return min(speed * self.s.magnitude, self.s.max_magnitude) if vector else self.s.magnitude
 
     def _settle(self, state: GateState) -> GateState:
-        self._candidate = None
+        self._candidate = self._anchor = None
         self.state = state
         return state
 
-    def _gate(self, unit: np.ndarray, confidence: float, magnitude: float, dwell: float, stamp: float) -> GateState:
+    def _gate(self, unit: np.ndarray, confidence: float, magnitude: float, dwell: float, stamp: float,
+              vector: bool) -> GateState:
         best, cos = self._named(unit)
         cur = self.state
         if cur.active:
             if confidence < self.s.off_confidence:
                 return self._settle(GateState(active=False, reason="low-confidence"))
             target = cur.direction
-            if self.s.output == "named" and best != cur.direction:
+            if vector:
+                held = np.asarray(cur.vector)
+                if float(held @ unit) >= self._cone_cos:  # a turn within the cone is followed at once
+                    self._candidate = self._anchor = None
+                    return self._emit(None, unit, magnitude, confidence, "held", vector)
+                if self._stable_heading(unit, stamp, dwell):  # a wider turn must dwell first
+                    return self._emit(None, unit, magnitude, confidence, "switched", vector)
+                return self._emit(None, held, magnitude, confidence, "held", vector)
+            if cur.direction is None:  # was steering along a vector: the named input takes over at once
+                target = best
+            elif best != cur.direction:
                 advantage = cos[NAMES.index(best)] - cos[NAMES.index(cur.direction)]
                 if advantage > self.s.switch_margin and self._stable(best, stamp, dwell):
                     target = best
@@ -186,25 +216,36 @@ class DirectionGate:
             else:
                 self._candidate = None
             reason = "switched" if target != cur.direction else "held"
-            return self._emit(target, unit, magnitude, confidence, reason)
+            return self._emit(target, unit, magnitude, confidence, reason, vector)
         if confidence < self.s.on_confidence:
             return self._settle(GateState(active=False, reason="rest"))
-        if not self._stable(best, stamp, dwell):
+        stable = self._stable_heading(unit, stamp, dwell) if vector else self._stable(best, stamp, dwell)
+        if not stable:
             self.state = GateState(active=False, reason="dwell")
             return self.state
-        return self._emit(best, unit, magnitude, confidence, "activated")
+        return self._emit(best, unit, magnitude, confidence, "activated", vector)
 
     def _stable(self, candidate: str, stamp: float, dwell: float) -> bool:
         """Has `candidate` been the winner continuously for `dwell` seconds (source clock)?"""
         if self._candidate != candidate:
             self._candidate, self._candidate_since = candidate, stamp
+        return self._dwelt(stamp, dwell)
+
+    def _stable_heading(self, unit: np.ndarray, stamp: float, dwell: float) -> bool:
+        """Has the heading stayed within `dwell_cone_deg` of where it was for `dwell` seconds?"""
+        if self._anchor is None or float(self._anchor @ unit) < self._cone_cos:
+            self._anchor, self._candidate_since = unit.copy(), stamp
+        return self._dwelt(stamp, dwell)
+
+    def _dwelt(self, stamp: float, dwell: float) -> bool:
         if stamp - self._candidate_since >= dwell:
-            self._candidate = None
+            self._candidate = self._anchor = None
             return True
         return False
 
-    def _emit(self, direction: str | None, unit: np.ndarray, magnitude: float, confidence: float, reason: str) -> GateState:
-        if self.s.output == "named":
+    def _emit(self, direction: str | None, unit: np.ndarray, magnitude: float, confidence: float, reason: str,
+              vector_output: bool) -> GateState:
+        if not vector_output:
             vector = DIRECTION_VECTORS[direction]
         else:
             vector = tuple(float(x) for x in unit)

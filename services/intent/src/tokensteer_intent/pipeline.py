@@ -9,6 +9,7 @@ While the owner's samples stream in, re-sends ride on them (see `poll`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -25,6 +26,11 @@ class OutputSettings(BaseModel):
     """Re-send rate of an active direction."""
     idle_rate_hz: float = Field(default=1.0, ge=0.0, le=100.0)
     """Re-send rate of the released state (0: send it once only)."""
+    vector_step_deg: float = Field(default=5.0, ge=0.0, le=90.0)
+    """A steering vector that turned more than this since the last message is sent at once; a
+    smaller turn rides on the next steady re-send (a 1 kHz decoder does not send 1,000 messages a second)."""
+    speed_step: float = Field(default=0.05, ge=0.0, le=2.0)
+    """Likewise for a change of speed (m/s)."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +51,8 @@ class IntentPipeline:
         self._activated_at: dict[str, float] = {}
         self.owner: str | None = None
         self._last_sent: tuple | None = None
+        self._last_state: GateState = IDLE
+        self._step_cos = math.cos(math.radians(self.out.vector_step_deg))
         self._last_sent_at = float("-inf")
         self._last_source = "intent"
 
@@ -80,16 +88,24 @@ class IntentPipeline:
         if owner is not None:
             self._last_source = owner
         self.owner = owner
-        key = (state.active, state.direction, state.vector, owner) if state.active else (False,)
-        changed = key != self._last_sent
+        key = (state.active, state.direction, owner) if state.active else (False,)
+        changed = key != self._last_sent or (state.active and self._moved(state))
         period = 1.0 / self.out.rate_hz if state.active else (1.0 / self.out.idle_rate_hz if self.out.idle_rate_hz else None)
         if period is not None and state.active and not sample and self._streaming(owner, now, period):
             period *= 1.5
         due = changed or (period is not None and now - self._last_sent_at >= period)
         if not due:
             return None
-        self._last_sent, self._last_sent_at = key, now
+        self._last_sent, self._last_sent_at, self._last_state = key, now, state
         return Decision(state, source, changed)
+
+    def _moved(self, state: GateState) -> bool:
+        """Has the steering vector or speed changed by more than a step since the last message?"""
+        last = self._last_state
+        if last.vector is None or state.vector is None:
+            return True
+        cos = sum(a * b for a, b in zip(last.vector, state.vector))
+        return cos < self._step_cos - 1e-12 or abs(state.magnitude - last.magnitude) > self.out.speed_step
 
     def _streaming(self, source: str, now: float, period: float) -> bool:
         """The source's last sample came within the last period (its next one is due soon)."""
