@@ -1,0 +1,125 @@
+"""Channel mapping, timestamps and the sample checks, without LSL (pure logic, a fake clock)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tokensteer_intent.plugin import IntentInput
+from tokensteer_plugin_lsl.channels import ChannelMap, StreamFormatError
+from tokensteer_plugin_lsl.convert import ChunkConverter
+from tokensteer_plugin_lsl.loopback import session_of, write_config
+from tokensteer_plugin_lsl.settings import LslSettings
+from tokensteer_plugin_lsl.timing import StampMapper
+
+LABELS = ["vx", "vy", "vz", "go", "p", "n"]
+
+
+class Clock:
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def converter(options: dict, labels=LABELS, wall: Clock | None = None, **mapper) -> ChunkConverter:
+    s = LslSettings.from_options({"name": "v", **options})
+    wall = wall or Clock()
+    lsl = Clock(50.0)  # the LSL clock runs 950 s behind the wall clock here
+    stamps = StampMapper(s.max_future_s, s.max_age_s, lsl, wall, **mapper)
+    return ChunkConverter(s, s.channels.resolve(len(labels), "float32", labels), stamps)
+
+
+def run(conv: ChunkConverter, rows, ts) -> list:
+    return list(conv.convert(np.asarray(rows, dtype=float), np.asarray(ts, dtype=float)))
+
+
+def test_channels_by_index_label_and_sign():
+    m = ChannelMap.from_options({"x": "vy", "y": "-0", "z": 2}).resolve(3, "double64", ["vx", "vy", "vz"])
+    v = m.velocity(np.array([[1.0, 2.0, 3.0]]))
+    np.testing.assert_allclose(v, [[2.0, -1.0, 3.0]])
+
+
+@pytest.mark.parametrize("options,count,fmt,labels,match", [
+    ({}, 1, "float32", [None], "channel 1, but the stream has 1 channels"),
+    ({"z": 2}, 2, "float32", [None, None], "z is channel 2"),
+    ({"channel_count": 3}, 4, "float32", [None] * 4, "has 4 channels, the settings say 3"),
+    ({}, 3, "string", [None] * 3, "not numeric"),
+    ({"x": "cursor_x"}, 3, "float32", ["vx", "vy", None], "labelled 'cursor_x'; the stream's labels: vx, vy"),
+    ({"x": 1}, 3, "float32", [None] * 3, "channel 1 is both x and y"),
+])
+def test_a_stream_that_is_not_the_velocity_asked_for_is_a_typed_error(options, count, fmt, labels, match):
+    with pytest.raises(StreamFormatError, match=match):
+        ChannelMap.from_options(options).resolve(count, fmt, labels)
+
+
+@pytest.mark.parametrize("options", [{"frame": "cursor"}, {"units": "mm"}, {"scale": "0"}, {"x": "-"},
+                                     {"gate": "-3"}, {"max_age_s": "-1"}, {"channel_count": 1}, {"name": "a'b"}])
+def test_bad_options_are_refused_when_built(options):
+    with pytest.raises(ValueError):
+        LslSettings.from_options(options)
+
+
+def test_good_samples_carry_wall_clock_stamps_and_the_mapping():
+    conv = converter({"x": "vx", "y": "vy", "z": "vz", "scale": 2.0, "frame": "screen", "units": "m/s"})
+    out = run(conv, [[0.1, 0.2, 0.0, 1, 1, 0], [0.3, 0.0, 0.1, 1, 1, 1]], [49.98, 49.99])
+    assert [type(o) for o in out] == [IntentInput, IntentInput]
+    np.testing.assert_allclose(out[1].velocity, [0.6, 0.0, 0.2])
+    assert out[0].source_stamp == pytest.approx(999.98) and out[1].source_stamp == pytest.approx(999.99)
+    assert out[0].frame == "screen" and out[0].units == "m/s" and out[0].kind == "continuous"
+
+
+def test_time_correction_moves_the_stamps():
+    conv = converter({}, correction=0.25)  # the outlet's clock is 0.25 s behind this machine's LSL clock
+    (sample,) = run(conv, [[1, 0, 0, 1, 1, 0]], [49.7])
+    assert sample.source_stamp == pytest.approx(999.95)
+
+
+@pytest.mark.parametrize("bad_row,bad_ts,reason", [
+    ([np.nan, 0, 0, 1, 1, 1], 49.99, "non-finite velocity"),
+    ([np.inf, 0, 0, 1, 1, 1], 49.99, "non-finite velocity"),
+    ([1, 0, 0, 1, 1.5, 1], 49.99, "confidence outside [0, 1]"),
+    ([1, 0, 0, 1, np.nan, 1], 49.99, "confidence outside [0, 1]"),
+    ([1, 0, 0, 1, 1, 1], 50.0 + 3600.0, "timestamp future"),
+    ([1, 0, 0, 1, 1, 1], 49.0, "timestamp stale"),
+    ([1, 0, 0, 1, 1, 1], 49.90, "timestamp backwards"),
+])
+def test_an_unsound_sample_never_steers_and_stops_the_steering_at_once(bad_row, bad_ts, reason):
+    conv = converter({"confidence": "p"})
+    good = run(conv, [[1, 0, 0, 1, 1, 0]], [49.95])
+    assert len(good) == 1 and conv.steering
+    out = run(conv, [bad_row, bad_row], [bad_ts, bad_ts])
+    assert out[0] == ("refused", reason)
+    assert [o.kind for o in out if isinstance(o, IntentInput)] == ["release"]  # once, not per sample
+    assert out[1].source_stamp >= good[0].source_stamp
+    assert conv.counts[reason] == 2 and not conv.steering
+    # sound again: steers again, with stamps after the release
+    after = run(conv, [[0, 1, 0, 1, 0.9, 2]], [49.999])
+    assert after[0].kind == "continuous" and after[0].confidence == pytest.approx(0.9)
+    assert after[0].source_stamp >= out[1].source_stamp
+
+
+def test_the_gate_channel_releases_and_holds():
+    conv = converter({"gate": "go"})
+    out = run(conv, [[1, 0, 0, 1, 1, 0], [1, 0, 0, 0, 1, 0], [1, 0, 0, 0.2, 1, 0], [0, 1, 0, 0.9, 1, 0]],
+              [49.95, 49.96, 49.97, 49.98])
+    assert [o.kind for o in out] == ["continuous", "release", "continuous"]
+    assert conv.counts["gate closed"] == 2
+
+
+def test_counter_gaps_are_counted_as_lost():
+    conv = converter({"counter": "n"})
+    run(conv, [[1, 0, 0, 1, 1, 0], [1, 0, 0, 1, 1, 1], [1, 0, 0, 1, 1, 4]], [49.95, 49.96, 49.97])
+    run(conv, [[1, 0, 0, 1, 1, 5], [1, 0, 0, 1, 1, 9]], [49.98, 49.99])
+    assert conv.counts["lost"] == 2 + 3 and conv.counts["received"] == 5
+
+
+def test_loopback_config_names_its_session(tmp_path):
+    path = write_config("run-42", tmp_path / "lsl.cfg")
+    text = path.read_text()
+    assert session_of(path) == "run-42"
+    for line in ("ResolveScope = machine", "KnownPeers = {127.0.0.1}", "IPv6 = disable", "ListenAddress = 127.0.0.1"):
+        assert line in text
+    with pytest.raises(ValueError):
+        write_config("a\n[lab]", tmp_path / "x.cfg")
