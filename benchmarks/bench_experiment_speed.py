@@ -18,9 +18,10 @@ import time
 import numpy as np
 
 from tokensteer.training.evaluate import EvalConfig, Runner
-from tokensteer.experiments.runner import Deployment, DeploymentOptions, TrialRunner
+from tokensteer.experiments.runner import DeploymentOptions, TrialRunner
 from tokensteer.experiments.trials import Trial, control, steer_script
-from tokensteer_policy.settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS
+from tokensteer_policy.policy_dir import PolicyDir
+from tokensteer_policy.settings import EMBEDDED_EXECUTE_STEPS
 
 DIRECTIONS = ("forward", "left", "back", "right")
 
@@ -32,7 +33,7 @@ def main() -> None:
     args = ap.parse_args()
     cases = [(10_000 + i, DIRECTIONS[i % 4]) for i in range(args.seeds)]
 
-    runner = Runner(EvalConfig(checkpoint=EMBEDDED_DIR, execute=EMBEDDED_EXECUTE_STEPS, max_steps=args.steps, w=2, b=0, magnitude=1.0, steer_s=1.0))
+    runner = Runner(EvalConfig(checkpoint=PolicyDir.embedded().root, execute=EMBEDDED_EXECUTE_STEPS, max_steps=args.steps, w=2, b=0, magnitude=1.0, steer_s=1.0))
     runner.episode("block_bowl", cases[0][0], None, cases[0][1])  # warm-up: model load, first render
     t0, steps_in = time.perf_counter(), 0
     for seed, d in cases:
@@ -40,9 +41,9 @@ def main() -> None:
     wall_in = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    with Deployment(DeploymentOptions(), report=lambda line: None) as dep:
+    with DeploymentOptions().deployment(report=lambda line: None) as dep:
         start_s = time.perf_counter() - t0
-        trials = TrialRunner(dep.session, dep.keys)
+        trials = TrialRunner(dep)
         try:
             records = [trials.run(Trial(key=f"s{s}-{d}", task="block_bowl", seed=s, max_steps=args.steps,
                                         control=control(True, 0, 2), user=steer_script(d, 1.0, 1.0))) for s, d in cases]

@@ -18,6 +18,7 @@ import time
 import numpy as np
 import zenoh
 
+from tokensteer.client import fetch_spec
 from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DirectionIntent, NormStats, PolicySpec
@@ -71,8 +72,7 @@ def main() -> None:
                 query = []
                 for i in range(args.n // 4 + 20):
                     t0 = time.perf_counter()
-                    reply = next(iter(session.get(keys.policy_spec, timeout=5)))
-                    codec.decode(reply.ok.payload.to_bytes(), PolicySpec)
+                    fetch_spec(session, keys, timeout_s=5.0)
                     if i >= 20:
                         query.append(time.perf_counter() - t0)
                 print(f"payload {len(codec.encode(msg))} B, 2 processes via a local router (client mode)")

@@ -43,13 +43,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from tokensteer.demo import policy_environment
-from tokensteer.launcher import Launcher, client_settings, state_dir
-from tokensteer.steer import KeyPipe, SteerOptions, steer_definitions
+from tokensteer.client import Deployment, PolicySetup, SimSetup
+from tokensteer.launcher import client_settings, state_dir
+from tokensteer.steer import KeyPipe, SteerOptions, steer_settings
 from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import (DecodeTrace, DirectionIntent, EpisodeCommand, EpisodeEvent, PolicySpec, RawIntentSample,
-                                      RobotState, SteeringTokens)
+from tokensteer_proto.messages import DecodeTrace, DirectionIntent, EpisodeEvent, RawIntentSample, RobotState, SteeringTokens
 
 ARROWS = {"forward": b"\x1b[A", "back": b"\x1b[B"}
 
@@ -111,91 +110,85 @@ def _ms(a: float | None, b: float | None) -> float | None:
 
 
 def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_timeout_s: float, hold_s: float = 1.2,
-            max_hold_s: float = 5.0, startup_timeout_s: float = 900.0) -> dict:
-    options = SteerOptions(interrupt=interrupt, viewer="none", max_steps=100_000)
+            max_hold_s: float = 5.0, startup_timeout_s: float | None = None) -> dict:
+    options = SteerOptions(interrupt=interrupt, viewer="none", max_steps=100_000, startup_timeout_s=startup_timeout_s)
     namespace = f"bench-steer-{uuid.uuid4().hex[:8]}"
     run_dir = state_dir() / "runs" / namespace
     run_dir.mkdir(parents=True, exist_ok=True)
     pipe = KeyPipe(run_dir / "keys.fifo")
-    policy_env, _ = policy_environment()
     # a longer chunk deadline than the sim's 0.5 s: on a loaded CPU a decode can take longer, and then
     # nothing would execute at all; the decode time is reported next to the latencies
-    extra = {"sim": {"TOKENSTEER_CHUNK_TIMEOUT_S": str(chunk_timeout_s)},
-             "policy": {"TOKENSTEER_INFER_MAX_WAIT_S": str(chunk_timeout_s * 0.6)}}
-    defs = [replace(d, environment={**d.environment, **extra.get(d.name, {})})
-            for d in steer_definitions(options, pipe.path, policy_env, run_dir) if d.name != "view"]
-    launcher = Launcher(defs, namespace=namespace, startup_timeout_s=startup_timeout_s, report=lambda line: None)
+    settings = steer_settings(options, pipe.path, namespace, view=False, sim=SimSetup(chunk_timeout_s=chunk_timeout_s),
+                              policy=PolicySetup(infer_max_wait_s=chunk_timeout_s * 0.6))
+    dep = Deployment(replace(settings, state_file=None), report=lambda line: None, sender="bench")
     echo_proc = None
     try:
-        launcher.start()
-        echo_proc = subprocess.Popen([sys.executable, __file__, "--echo", launcher.router_endpoints[0], namespace])
-        with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as z:
-            keys = launcher.keys
-            probe = Probe(z, keys)
-            while not any(r.ok for r in z.get(keys.policy_spec, timeout=2.0)):
-                pass
-            def start(seed: int) -> None:
-                cmd = EpisodeCommand.now("bench", seed + 1, action="start", task="block_bowl", seed=seed, max_steps=100_000)
-                reply = next(iter(z.get(keys.sim_episode, payload=codec.encode(cmd), timeout=30)))
-                assert reply.ok is not None, reply.err.payload.to_string()
+        dep.start()
+        z, keys = dep.session, dep.keys
+        echo_proc = subprocess.Popen([sys.executable, __file__, "--echo", dep.router_endpoints[0], namespace])
+        probe = Probe(z, keys)
+        dep.policy_spec()
 
-            start(0)
-            for _ in range(50):  # the echo is up when it answers
-                try:
-                    probe.round_trip()
-                    break
-                except queue.Empty:
-                    continue
-            time.sleep(2.0)
-            rows, rtts, episodes_ended = [], [], 0
-            for i in range(presses):
-                direction = "forward" if i % 2 == 0 else "back"
-                probe.pump()
-                if len(probe.ends) > episodes_ended:  # the policy finished the task (or it timed out): a new one
-                    episodes_ended = len(probe.ends)
-                    start(i + 1)
-                    time.sleep(1.0)
-                time.sleep(rng.uniform(0.7, 1.5))
-                rtts += [probe.round_trip() for _ in range(5)]
-                key_at = time.time()
-                steered = lambda: next((s.stamp for s in probe.states  # noqa: E731
-                                        if s.stamp >= key_at and s.steered and s.direction == direction), None)
-                # held (first press, then the terminal's auto-repeat) for `hold_s`, longer until the arm
-                # moves steered, as a person holds a key until it acts (at most `max_hold_s`)
-                while time.time() < key_at + hold_s or (steered() is None and time.time() < key_at + max_hold_s):
-                    pipe.write(ARROWS[direction])
-                    time.sleep(0.033)
-                    probe.pump()
-                pipe.write(b" ")
+        def start(seed: int) -> None:
+            dep.start_episode("block_bowl", seed, max_steps=100_000)
+
+        start(0)
+        for _ in range(50):  # the echo is up when it answers
+            try:
+                probe.round_trip()
+                break
+            except queue.Empty:
+                continue
+        time.sleep(2.0)
+        rows, rtts, episodes_ended = [], [], 0
+        for i in range(presses):
+            direction = "forward" if i % 2 == 0 else "back"
+            probe.pump()
+            if len(probe.ends) > episodes_ended:  # the policy finished the task (or it timed out): a new one
+                episodes_ended = len(probe.ends)
+                start(i + 1)
                 time.sleep(1.0)
+            time.sleep(rng.uniform(0.7, 1.5))
+            rtts += [probe.round_trip() for _ in range(5)]
+            key_at = time.time()
+            steered = lambda: next((s.stamp for s in probe.states  # noqa: E731
+                                    if s.stamp >= key_at and s.steered and s.direction == direction), None)
+            # held (first press, then the terminal's auto-repeat) for `hold_s`, longer until the arm
+            # moves steered, as a person holds a key until it acts (at most `max_hold_s`)
+            while time.time() < key_at + hold_s or (steered() is None and time.time() < key_at + max_hold_s):
+                pipe.write(ARROWS[direction])
+                time.sleep(0.033)
                 probe.pump()
-                act = steered()
-                tok, made = next(((at, t.stamp) for at, t in probe.tokens if at >= key_at and t.direction == direction), (None, None))
-                raw = next((r.stamp for r in probe.raw if r.stamp >= key_at and r.direction == direction), None)
-                intent = next((d.stamp for d in probe.directions if d.stamp >= key_at and d.active and d.direction == direction), None)
-                first = next((t for t in probe.traces if t.stamp >= key_at and t.forced.sum() > 0 and act is not None
-                              and t.step <= next(s.step for s in probe.states if s.stamp == act)), None)
-                since = [st for st in probe.states if st.stamp >= key_at]
-                forced = [int(t.forced.sum()) for t in probe.traces if t.stamp >= key_at]
-                row = {"states": len(since), "steered_states": sum(st.steered for st in since),
-                       "holding": sum(st.holding for st in since), "forced_per_chunk": forced,
-                       "direction": direction, "key_to_action_ms": None if act is None else (act - key_at) * 1e3,
-                       "key_to_tokens_ms": None if tok is None else (tok - key_at) * 1e3,
-                       "sample_to_tokens_ms": None if tok is None or raw is None else (tok - raw) * 1e3,
-                       "intent_ms": _ms(raw, intent), "kinematics_ms": _ms(intent, made), "last_hop_ms": _ms(made, tok),
-                       "steered_decode_ms": None if first is None else first.total_ms}
-                rows.append(row)
-                report(f"  interrupt={interrupt} press {i + 1}/{presses} {direction}: " +
-                       ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items() if k != "direction"))
-            spec = codec.decode(next(iter(z.get(keys.policy_spec, timeout=5.0))).ok.payload.to_bytes(), PolicySpec)
-            return {"interrupt": interrupt, "presses": rows, "raw_round_trip_ms": [r * 1e3 for r in rtts],
-                    "decode_ms": [t.total_ms for t in probe.traces], "episodes": len(probe.ends) + 1,
-                    "execute_steps": spec.execute_steps, "spec_version": spec.spec_version}
+            pipe.write(b" ")
+            time.sleep(1.0)
+            probe.pump()
+            act = steered()
+            tok, made = next(((at, t.stamp) for at, t in probe.tokens if at >= key_at and t.direction == direction), (None, None))
+            raw = next((r.stamp for r in probe.raw if r.stamp >= key_at and r.direction == direction), None)
+            intent = next((d.stamp for d in probe.directions if d.stamp >= key_at and d.active and d.direction == direction), None)
+            first = next((t for t in probe.traces if t.stamp >= key_at and t.forced.sum() > 0 and act is not None
+                          and t.step <= next(s.step for s in probe.states if s.stamp == act)), None)
+            since = [st for st in probe.states if st.stamp >= key_at]
+            forced = [int(t.forced.sum()) for t in probe.traces if t.stamp >= key_at]
+            row = {"states": len(since), "steered_states": sum(st.steered for st in since),
+                   "holding": sum(st.holding for st in since), "forced_per_chunk": forced,
+                   "direction": direction, "key_to_action_ms": None if act is None else (act - key_at) * 1e3,
+                   "key_to_tokens_ms": None if tok is None else (tok - key_at) * 1e3,
+                   "sample_to_tokens_ms": None if tok is None or raw is None else (tok - raw) * 1e3,
+                   "intent_ms": _ms(raw, intent), "kinematics_ms": _ms(intent, made), "last_hop_ms": _ms(made, tok),
+                   "steered_decode_ms": None if first is None else first.total_ms}
+            rows.append(row)
+            report(f"  interrupt={interrupt} press {i + 1}/{presses} {direction}: " +
+                   ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items() if k != "direction"))
+        spec = dep.policy_spec()
+        return {"interrupt": interrupt, "presses": rows, "raw_round_trip_ms": [r * 1e3 for r in rtts],
+                "decode_ms": [t.total_ms for t in probe.traces], "episodes": len(probe.ends) + 1,
+                "execute_steps": spec.execute_steps, "spec_version": spec.spec_version}
     finally:
         if echo_proc is not None:
             echo_proc.terminate()
             echo_proc.wait(timeout=10)
-        launcher.stop()
+        dep.stop()
         pipe.close()
 
 
@@ -219,7 +212,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-timeout", type=float, default=2.0, help="The sim's chunk deadline (s).")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/steer_latency.json"))
-    ap.add_argument("--startup-timeout", type=float, default=900.0, help="Seconds for the services to come up (a loaded box is slow).")
+    ap.add_argument("--startup-timeout", type=float, default=None,
+                    help="Seconds for the services to come up (default: $TOKENSTEER_STARTUP_TIMEOUT_S, else 300; a loaded box is slow).")
     ap.add_argument("--together", action="store_true",
                     help="Run the interrupt-on and -off deployments at the same time (same load for both; half the wall time).")
     ap.add_argument("--echo", nargs=2, help=argparse.SUPPRESS)

@@ -14,14 +14,18 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
 from tokensteer_kinematics.model import default_model
 from tokensteer_kinematics.steering import SteeringSpec, joint_velocity, steering_tokens
-from tokensteer_kinematics.synthetic import random_reachable_q, synthetic_policy_spec
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))  # the tests' synthetic data
+from synthetic_kinematics import random_reachable_q, synthetic_policy_spec  # noqa: E402
 from tokensteer_proto.messages import DIRECTION_VECTORS
 
 

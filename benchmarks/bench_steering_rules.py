@@ -88,7 +88,7 @@ def table(summary: dict) -> str:
 
 def main(args: Args) -> dict:
     from tokensteer.training.evaluate import EvalConfig, Runner
-    from tokensteer_policy.settings import EMBEDDED_DIR
+    from tokensteer_policy.policy_dir import PolicyDir
 
     settings = {s: parse_setting(s) for s in args.settings}
     rows: list[dict] = []
@@ -112,7 +112,7 @@ def main(args: Args) -> dict:
             break
         rule, w = settings[setting]
         if setting not in runners:
-            runners[setting] = Runner(EvalConfig(checkpoint=args.checkpoint or EMBEDDED_DIR, tasks=(), seeds=0,
+            runners[setting] = Runner(EvalConfig(checkpoint=args.checkpoint or PolicyDir.embedded().root, tasks=(), seeds=0,
                                                  execute=args.execute, max_steps=args.max_steps, w=w, b=0, rule=rule,
                                                  magnitude=1.0, steer_s=1.0))
         r = runners[setting].episode("block_bowl", seed, None, direction)

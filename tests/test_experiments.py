@@ -21,10 +21,12 @@ pytest.importorskip("tokensteer_policy")
 from tokensteer.training.evaluate import EvalConfig, Runner  # noqa: E402
 from tokensteer.experiments.base import Condition, Params, experiment_names, make_experiment  # noqa: E402
 from tokensteer.experiments.run import run_experiments  # noqa: E402
-from tokensteer.experiments.runner import Deployment, DeploymentOptions, TrialRunner  # noqa: E402
+from tokensteer.client import Deployment  # noqa: E402
+from tokensteer.experiments.runner import DeploymentOptions, TrialRunner  # noqa: E402
 from tokensteer.experiments.store import RecordStore, SettingMismatch  # noqa: E402
 from tokensteer.experiments.trials import Trial, control, steer_script  # noqa: E402
-from tokensteer_policy.settings import EMBEDDED_DIR, EMBEDDED_EXECUTE_STEPS  # noqa: E402
+from tokensteer_policy.policy_dir import PolicyDir
+from tokensteer_policy.settings import EMBEDDED_EXECUTE_STEPS  # noqa: E402
 from tokensteer_proto.messages import SteeringControl  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,7 +42,7 @@ def _trial(seed: int, direction: str | None, max_steps: int) -> Trial:
 
 def _in_process(cases, max_steps: int) -> list[tuple[dict, np.ndarray]]:
     """`tokensteer eval`'s own episode loop: decoder, steering tokens and sim in one process."""
-    runner = Runner(EvalConfig(checkpoint=EMBEDDED_DIR, execute=EMBEDDED_EXECUTE_STEPS, max_steps=max_steps, w=2, b=0, magnitude=1.0, steer_s=1.0))
+    runner = Runner(EvalConfig(checkpoint=PolicyDir.embedded().root, execute=EMBEDDED_EXECUTE_STEPS, max_steps=max_steps, w=2, b=0, magnitude=1.0, steer_s=1.0))
     out = []
     for seed, direction in cases:
         result = runner.episode("block_bowl", seed, None, direction)
@@ -49,7 +51,7 @@ def _in_process(cases, max_steps: int) -> list[tuple[dict, np.ndarray]]:
 
 
 def _run(dep: Deployment, cases, max_steps: int) -> list[dict]:
-    runner = TrialRunner(dep.session, dep.keys)
+    runner = TrialRunner(dep)
     try:
         return [runner.run(_trial(seed, d, max_steps)) for seed, d in cases]
     finally:
@@ -57,14 +59,14 @@ def _run(dep: Deployment, cases, max_steps: int) -> list[dict]:
 
 
 def _services(cases, max_steps: int, real_time: bool) -> list[dict]:
-    with Deployment(DeploymentOptions(real_time=real_time), report=lambda line: None) as dep:
+    with DeploymentOptions(real_time=real_time).deployment(report=lambda line: None) as dep:
         return _run(dep, cases, max_steps)
 
 
 @pytest.fixture(scope="module")
 def fast():
     """One deployment as `tokensteer experiment` starts it (sim time, lockstep, as fast as possible)."""
-    with Deployment(DeploymentOptions(), report=lambda line: None) as dep:
+    with DeploymentOptions().deployment(report=lambda line: None) as dep:
         yield dep
 
 
@@ -76,6 +78,7 @@ def _same_episode(service: dict, in_process: tuple[dict, np.ndarray], trajectory
         np.testing.assert_allclose(np.asarray(service["path"]), path, atol=6e-5)
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(1800)  # two deployments: minutes each to start on a loaded machine
 def test_lockstep_services_give_the_in_process_episode_fast_and_at_15_hz(fast):
     """A seed gives the same episode through the services as fast as possible, at 15 Hz wall
@@ -89,6 +92,7 @@ def test_lockstep_services_give_the_in_process_episode_fast_and_at_15_hz(fast):
     assert service["timing"]["wall_s"] >= steps / 15.0 * 0.95  # it did run on the wall clock's 15 Hz
 
 
+@pytest.mark.e2e
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
 def test_lockstep_full_episodes_pick_the_same_block():
@@ -107,11 +111,12 @@ QUICK = Params(trials=1, max_steps=12)
 def all_run(tmp_path_factory, fast):
     """`tokensteer experiment all --trials 1 --max-steps 12 --connect ...`: joining a running deployment."""
     out = tmp_path_factory.mktemp("experiments") / "all"
-    options = DeploymentOptions(connect=fast.launcher.router_endpoints, namespace=fast.keys.namespace)
+    options = DeploymentOptions(connect=fast.router_endpoints, namespace=fast.keys.namespace)
     summary = run_experiments("all", QUICK, options, out, report=lambda line: None, progress=False)
     return out, summary
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(1800)
 def test_every_experiment_runs_end_to_end_and_writes_its_report(all_run):
     out, summary = all_run
@@ -135,6 +140,7 @@ def test_every_experiment_runs_end_to_end_and_writes_its_report(all_run):
     assert all(r["traces"][0]["forced"][:2] == [1, 1] for r in entropy)
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(2400)
 def test_a_killed_run_resumed_ends_with_the_records_of_an_uninterrupted_one(all_run, tmp_path):
     out, _ = all_run

@@ -18,7 +18,7 @@ from tokensteer_proto.messages import DirectionIntent
 from tokensteer_proto.testing import service_env, wait_alive
 
 pytest.importorskip("tokensteer_plugin_keyboard")
-pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+pytestmark = [pytest.mark.e2e, pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")]
 
 
 def _env_lines(env: dict[str, str]) -> str:

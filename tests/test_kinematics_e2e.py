@@ -20,7 +20,9 @@ from tokensteer_proto.testing import service_env, wait_alive
 pytest.importorskip("tokensteer_kinematics")
 from tokensteer_kinematics.model import default_model  # noqa: E402
 from tokensteer_kinematics.steering import steering_chunk  # noqa: E402
-from tokensteer_kinematics.synthetic import random_reachable_q, synthetic_policy_spec  # noqa: E402
+from synthetic_kinematics import random_reachable_q, synthetic_policy_spec  # noqa: E402
+
+pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
 
 
 @pytest.fixture

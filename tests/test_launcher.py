@@ -18,6 +18,8 @@ import zenoh
 from tokensteer.definitions import load_definitions
 from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
 
+pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
+
 REPO = Path(__file__).resolve().parents[1]
 TOKENSTEER = [sys.executable, "-m", "tokensteer"]
 UP_S = startup_timeout_s() + 30
@@ -157,9 +159,9 @@ def test_a_failed_start_leaves_nothing_running(tmp_path, monkeypatch):
                         startup_timeout_s=0.01, report=lambda line: None)
     with pytest.raises(LaunchError, match="not alive after"):
         launcher.start()
-    procs = [launcher._router, *launcher._procs.values()]
-    assert len(procs) == 2 and all(p is not None and p.poll() is not None for p in procs)
-    assert launcher._session is None and launcher.stop() == {"echo": launcher._procs["echo"].returncode}
+    procs = launcher.processes
+    assert set(procs) == {"router", "echo"} and all(p.poll() is not None for p in procs.values())
+    assert not launcher.connected and launcher.stop() == {"echo": procs["echo"].returncode}
 
 
 def test_restart_on_request_replaces_one_process_and_keeps_the_router(tmp_path):

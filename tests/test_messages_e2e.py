@@ -16,6 +16,8 @@ from tokensteer_proto.messages import (
 )
 from tokensteer_proto.testing import sample_messages, service_env, unique_namespace, wait_alive
 
+pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
+
 REPO = Path(__file__).resolve().parents[1]
 
 PUBSUB_KEYS = {  # message type -> home key (the echo service listens there)

@@ -18,7 +18,7 @@ from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
 from tokensteer_proto.testing import LAG_S, service_env, wait_alive
 
 # the policy's start (torch, LeRobot) may take up to the start deadline on a loaded machine
-pytestmark = pytest.mark.timeout(startup_timeout_s() + 120)
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(startup_timeout_s() + 120)]
 
 pytest.importorskip("tokensteer_policy")
 from tokensteer_policy.testing import constant_chunk, make_obs  # noqa: E402

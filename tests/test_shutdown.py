@@ -12,8 +12,12 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.testing import service_env, unique_namespace, wait_alive
+
+pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
 
 ECHO = Path(__file__).resolve().parent / "support" / "echo_service.py"
 

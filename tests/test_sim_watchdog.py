@@ -28,7 +28,7 @@ from tokensteer_proto.keys import Keys
 
 REPO = Path(__file__).resolve().parents[1]
 # the module's sim starts inside the first test: up to the start deadline on a loaded machine
-pytestmark = pytest.mark.timeout(startup_timeout_s() + 120)
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(startup_timeout_s() + 120)]
 PERIOD = 1.0 / 15.0
 DEADLINE_S = 0.3
 

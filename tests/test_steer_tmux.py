@@ -25,7 +25,7 @@ from tokensteer_proto.messages import DecodeTrace, RobotState
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.testing import free_port
 
-pytestmark = [pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux"), pytest.mark.timeout(1800)]
+pytestmark = [pytest.mark.e2e, pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux"), pytest.mark.timeout(1800)]
 REPO = Path(__file__).resolve().parents[1]
 # Deadlines, not durations: on a loaded 2-core box the services take minutes to come up and a decode
 # can take a second, so the key is held until the arm has been seen steered (or HOLD_S has passed).

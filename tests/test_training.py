@@ -64,11 +64,14 @@ def test_summary_counts_sir_and_modes():
     assert s["latency"]["decode_ms_median"] == 45.0
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_collect_train_eval_end_to_end(tmp_path):
+    """The pipeline at its smallest: 3 demonstrations at 32 px, 4 training steps of a one-layer
+    model, a closed-loop evaluation of 5 three-step episodes from the policy directory it wrote."""
     from tokensteer.training.collect import CollectConfig, collect
     from tokensteer.training.evaluate import EvalConfig, evaluate
     from tokensteer.training.train import TrainConfig, train
+    from tokensteer_policy.policy_dir import PolicyDir
 
     data = tmp_path / "demos"
     summary = collect(CollectConfig(root=data, episodes={"block_bowl": 2, "scattered_blocks": 1}, image_size=32))
@@ -76,8 +79,11 @@ def test_collect_train_eval_end_to_end(tmp_path):
     out = tmp_path / "run"
     res = train(TrainConfig(data=data, out=out, steps=4, eval_every=2, val_batches=1, batch_size=4, fast_vocab=200,
                             val_fraction=0.34, depth=1, width=64, mlp_dim=64, num_heads=2))
-    assert res["step"] == 4 and (out / "best" / "checkpoint" / "model.safetensors").is_file() and (out / "loss.png").is_file()
-    ev = evaluate(EvalConfig(checkpoint=out / "best", seeds=1, steer_seeds=1, tasks=("block_bowl",), max_steps=3, image_size=32))
+    best = PolicyDir(out / "best")
+    assert res["step"] == 4 and best.is_complete() and best.built_here and (out / "loss.png").is_file()
+    # one checkpoint writer: LeRobot's processor files too, their normaliser holding the same statistics
+    assert sorted(best.checkpoint.glob("policy_*processor*.json")) and best.read_stats()["action"]["q99"][-1] == 1.0
+    ev = evaluate(EvalConfig(checkpoint=best.root, seeds=1, steer_seeds=1, tasks=("block_bowl",), max_steps=3, image_size=32))
     assert ev["results"]["latency"]["decodes"] >= 5
 
 
@@ -174,9 +180,9 @@ def test_a_steered_lead_in_is_the_policy_driving_toward_the_experts_block_with_t
     """The embedded policy drives the first second(s), steered toward the block the expert will
     pick (the paper's protocol); every step is labelled by the expert, and the expert drives after."""
     from tokensteer.training.collect import CollectConfig, _env, record_episode
-    from tokensteer_policy.settings import EMBEDDED_DIR
+    from tokensteer_policy.policy_dir import PolicyDir
 
-    cfg = CollectConfig(root="unused", noise=(0.0,), steer_policy=EMBEDDED_DIR, steer_prob=1.0, steer_free_s=(0.5, 0.5))
+    cfg = CollectConfig(root="unused", noise=(0.0,), steer_policy=PolicyDir.embedded().root, steer_prob=1.0, steer_free_s=(0.5, 0.5))
     ep = record_episode("block_bowl", 1000, cfg)
     assert ep is not None and ep.info["push"] is None
     lead = ep.info["lead"]
@@ -209,14 +215,15 @@ def test_a_lead_in_ends_at_an_invalid_chunk_and_needs_a_policy():
 
 def test_a_collection_with_lead_ins_resumes_only_with_the_same_policy_weights(tmp_path):
     from tokensteer.training.collect import CollectConfig, _resume
+    from tokensteer_policy.policy_dir import PolicyDir
 
-    policy = tmp_path / "policy"
-    (policy / "checkpoint").mkdir(parents=True)
-    (policy / "checkpoint" / "model.safetensors").write_bytes(b"weights one")
-    cfg = CollectConfig(root=tmp_path / "demos", steer_policy=policy, steer_prob=0.5)
+    policy = PolicyDir(tmp_path / "policy")
+    policy.checkpoint.mkdir(parents=True)
+    policy.weights.write_bytes(b"weights one")
+    cfg = CollectConfig(root=tmp_path / "demos", steer_policy=policy.root, steer_prob=0.5)
     _resume(cfg, report=lambda _: None)
     _resume(cfg, report=lambda _: None)  # the same weights: resumes
-    (policy / "checkpoint" / "model.safetensors").write_bytes(b"weights two")  # retrained in place
+    policy.weights.write_bytes(b"weights two")  # retrained in place
     with pytest.raises(ValueError, match="steer_policy_weights_sha256"):
         _resume(cfg, report=lambda _: None)
 
@@ -343,27 +350,28 @@ def test_sources_name_a_dataset_and_optionally_some_of_its_tasks():
 def test_soup_averages_only_weights_and_refuses_policies_that_differ_otherwise(tmp_path):
     import torch
     from safetensors.torch import load_file, save_file
-    from tokensteer.training.soup import SHARED, WEIGHTS, SoupError, average
+    from tokensteer.training.soup import SoupError, average
+    from tokensteer_policy.policy_dir import PolicyDir
 
     def policy(name: str, value: float, stats: str = "{}") -> Path:
-        d = tmp_path / name
-        for part in SHARED:
-            (d / part).parent.mkdir(parents=True, exist_ok=True)
+        d = PolicyDir(tmp_path / name)
+        for part in d.shared_parts():
+            part.parent.mkdir(parents=True, exist_ok=True)
             if part.suffix:
-                (d / part).write_text(stats if part.name == "stats.json" else "{}")
+                part.write_text(stats if part == d.stats_file else "{}")
             else:
-                (d / part).mkdir()
-                (d / part / "tokenizer.json").write_text("{}")
-        save_file({"w": torch.full((2, 3), value), "steps": torch.tensor([7])}, d / WEIGHTS)
-        return d
+                part.mkdir()
+                (part / "tokenizer.json").write_text("{}")
+        save_file({"w": torch.full((2, 3), value), "steps": torch.tensor([7])}, d.weights)
+        return d.root
 
     a, b = policy("a", 1.0), policy("b", 2.0)
     out = average([a, b], tmp_path / "soup")
-    mixed = load_file(out / WEIGHTS)
+    mixed = load_file(PolicyDir(out).weights)
     assert torch.equal(mixed["w"], torch.full((2, 3), 1.5)) and torch.equal(mixed["steps"], torch.tensor([7]))
-    assert (out / "fast_tokenizer" / "tokenizer.json").is_file()
+    assert (PolicyDir(out).fast_tokenizer / "tokenizer.json").is_file()
     other = policy("c", 3.0, stats='{"mean": 1}')
-    with pytest.raises(SoupError, match="stats.json"):
+    with pytest.raises(SoupError, match=PolicyDir(a).stats_file.name):
         average([a, other], tmp_path / "refused")
     assert not (tmp_path / "refused").exists()
     with pytest.raises(SoupError, match="exists"):

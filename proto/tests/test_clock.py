@@ -8,6 +8,7 @@ import time
 import pytest
 
 from tokensteer_proto.clock import SimClock, WallClock, make_clock
+from tokensteer_proto.testing import wait_until
 
 
 def test_sim_time_stands_still_until_advanced_and_never_goes_back():
@@ -20,10 +21,10 @@ def test_sim_time_stands_still_until_advanced_and_never_goes_back():
 
     thread = threading.Thread(target=sleeper, daemon=True)
     thread.start()
-    time.sleep(0.6)  # wall time passes, sim time does not
+    wait_until(lambda: clock.sleeping_until(thread) == 0.5)  # asleep on sim time: wall time changes nothing
     assert not woke.is_set() and clock.now() == 0.0
     clock.advance(0.4)
-    assert not woke.wait(0.2)
+    assert clock.wait_settled([thread], 0.4, 60.0) and not woke.is_set()  # still asleep, until 0.5
     clock.advance(0.5)
     assert woke.wait(2.0)
     clock.advance(0.1)
@@ -35,7 +36,7 @@ def test_sim_sleep_returns_false_when_stopped():
     result = []
     thread = threading.Thread(target=lambda: result.append(clock.sleep(10.0, stop)), daemon=True)
     thread.start()
-    time.sleep(0.1)
+    wait_until(lambda: clock.sleeping_until(thread) == 10.0)  # asleep, for 10 s of sim time
     stop.set()
     thread.join(1.0)
     assert result == [False]
@@ -77,9 +78,7 @@ def test_wake_ends_a_sleep_early_and_unsettles_the_thread_until_it_sleeps_again(
     assert clock.wait_settled([thread], 2.0, 2.0)
     assert clock.wake(thread)
     assert not clock.settled([thread], 2.0)  # woken: it may still act at 2.0
-    deadline = time.monotonic() + 2.0
-    while not returned and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: returned)
     assert returned == [(True, 2.0)]  # returned at once, time unchanged
     assert not clock.settled([thread], 2.0)
     again.set()

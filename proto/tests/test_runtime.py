@@ -11,7 +11,7 @@ from tokensteer_proto.errors import IntentError
 from tokensteer_proto.messages import DirectionIntent, NormStats, PolicySpec
 from tokensteer_proto.runtime import QueryError, Service
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings
-from tokensteer_proto.testing import peer_settings, unique_namespace
+from tokensteer_proto.testing import peer_settings, unique_namespace, wait_until
 
 
 class Recorder(Service):
@@ -36,26 +36,19 @@ class Recorder(Service):
                             stats=NormStats(q01=-np.ones(8), q99=np.ones(8)), tokenizer_files={})
 
 
-def _wait(cond, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while not cond() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return cond()
-
-
 def test_handlers_rejections_and_errors_never_stop_the_service():
     ns = unique_namespace()
     with Recorder(peer_settings(ns, "a")) as rec:
         with Service(peer_settings(ns, "b", listen=False, connect=rec.listen_locators())) as peer:
-            assert _wait(lambda: any(True for _ in peer.session.liveliness().get(rec.keys.alive("recorder"), timeout=0.5)))
-            time.sleep(0.3)
+            # its token seen: its queryable and subscriptions are known here (they come before it)
+            assert wait_until(lambda: any(True for _ in peer.session.liveliness().get(rec.keys.alive("recorder"), timeout=0.5)))
             with pytest.raises(QueryError, match="no intent yet"):
                 peer.query(peer.keys.policy_spec, None, PolicySpec, timeout_s=2.0)
             for source in ("refuse", "crash", "ok"):
                 peer.publish(peer.keys.intent_direction, peer.message(DirectionIntent, active=False, source=source))
             peer.session.put(peer.keys.intent_direction, b"\x00\x01garbage")
             peer.session.put(peer.keys.intent_direction, codec.encode(peer.message(DirectionIntent, active=False, source="ok")))
-            assert _wait(lambda: len(rec.seen) == 2)
+            assert wait_until(lambda: len(rec.seen) == 2)
             counters = rec.counters.snapshot()
             assert counters["rejected"] == 1 and counters["errors"] == 1 and counters["refused"] >= 2
             assert peer.query(peer.keys.policy_spec, None, PolicySpec, timeout_s=2.0).horizon == 10
@@ -77,7 +70,7 @@ class Failing(Service):
 
 
 def _connected(svc: Service, peer: Service) -> bool:
-    return _wait(lambda: any(True for _ in peer.session.liveliness().get(svc.keys.alive(svc.name), timeout=0.5)))
+    return wait_until(lambda: any(True for _ in peer.session.liveliness().get(svc.keys.alive(svc.name), timeout=0.5)))
 
 
 def test_every_failed_query_gets_a_typed_error_reply():
@@ -112,7 +105,7 @@ def test_a_query_flood_is_answered_busy_never_silently_dropped():
             n = 600
             for _ in range(n):
                 peer.session.get(peer.keys.policy_infer, handler, payload=request, timeout=60.0)
-            assert _wait(lambda: len(closed) == n, timeout=70.0)
+            assert wait_until(lambda: len(closed) == n, timeout_s=70.0)
             busy = [a for a in answers if a != "ok"]
             counters = svc.counters.snapshot()
             assert busy and all(a.startswith("BusyError:") for a in busy)
@@ -181,7 +174,7 @@ def test_queries_that_waited_too_long_are_answered_stale_not_handled():
                 lambda r: answers.append("ok" if r.ok is not None else r.err.payload.to_string()), lambda: closed.append(1))
             for _ in range(4):  # at once: the first is handled, the rest wait 0.2 s behind it
                 peer.session.get(peer.keys.policy_infer, handler, payload=request, timeout=10.0)
-            assert _wait(lambda: len(closed) == 4, timeout=10.0)
+            assert wait_until(lambda: len(closed) == 4, timeout_s=10.0)
             assert answers.count("ok") == 1 and len(answers) == 4, answers
             assert all(a.startswith("StaleError: waited") for a in answers if a != "ok")
             assert svc.handled == 1 and svc.counters.snapshot()["stale_queries"] == 3

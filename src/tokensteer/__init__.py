@@ -1,5 +1,6 @@
-"""tokensteer: launcher and command line."""
+"""tokensteer: launcher, client and command line.
 
-# First, before any module of this package can import mujoco (collect, eval, demo and their worker
-# processes do): importing tokensteer_sim chooses MuJoCo's GL backend (tokensteer_sim/gl.py).
-import tokensteer_sim  # noqa: F401, E402
+Importing it imports no service package: `tokensteer status` and the launcher stay light. The
+modules that render in this process (the training pipeline) choose MuJoCo's GL backend first
+(`tokensteer/training/__init__.py`).
+"""

@@ -15,7 +15,6 @@ import typer
 
 from tokensteer_proto.runtime import on_stop_signals
 
-from .definitions import load_definitions, with_keyboard
 from .launcher import Launcher, LaunchError, RunState, state_dir
 from .status import collect_status, format_status
 
@@ -49,15 +48,14 @@ def up(
     secure: Annotated[bool, typer.Option(help="Secured profile: TLS, a login per service, deny-by-default ACL (docs/security.md).")] = False,
 ) -> None:
     """Start every service as a local process and supervise them until Ctrl-C or `tokensteer down`."""
-    definitions = load_definitions()
-    if keyboard:
-        definitions = with_keyboard(definitions)
-    if only:
-        wanted = [s.strip() for s in only.split(",") if s.strip()]
-        unknown = sorted(set(wanted) - {d.name for d in definitions})
-        if unknown:
-            raise typer.BadParameter(f"unknown services {unknown}; known: {[d.name for d in definitions]}")
-        definitions = [d for d in definitions if d.name in wanted]
+    from .client import DeploymentSettings, IntentSetup, service_definitions
+
+    settings = DeploymentSettings(intent=IntentSetup(plugins=("keyboard",) if keyboard else None),
+                                  only=tuple(s.strip() for s in only.split(",") if s.strip()) if only else None)
+    try:
+        definitions = service_definitions(settings)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
     if _state_file().exists() and _pid_alive(RunState.load(_state_file()).launcher_pid):
         typer.echo(f"a deployment is already up (state in {_state_file()}); run `tokensteer down` first", err=True)
         raise typer.Exit(2)
@@ -187,7 +185,7 @@ def steer(
     grpc_port: Annotated[int, typer.Option(help="Port of rerun's gRPC proxy.")] = 9876,
     web_port: Annotated[int, typer.Option(help="Port of the web viewer.")] = 9090,
     out: Annotated[Path, typer.Option(help="Where the session summary and each episode's .rrd go.")] = Path("runs/steer"),
-    timeout: Annotated[float, typer.Option(help="Seconds to wait for every service to be alive.")] = 180.0,
+    timeout: Annotated[Optional[float], typer.Option(help="Seconds to wait for every service to be alive (default: $TOKENSTEER_STARTUP_TIMEOUT_S, else 300).")] = None,
 ) -> None:
     """Steer it yourself: services up, the live view, an episode started, this terminal as the keyboard."""
     from .steer import SteerOptions, format_summary, run_steer
@@ -353,9 +351,9 @@ def eval_(
     """Run the embedded policy closed-loop in the sim: success, failure modes, picks, SIR, latency."""
     from .training.evaluate import EvalConfig, evaluate
 
-    from tokensteer_policy.settings import EMBEDDED_DIR
+    from tokensteer_policy.policy_dir import PolicyDir
 
-    cfg = EvalConfig(checkpoint=checkpoint or EMBEDDED_DIR, seeds=seeds, steer_seeds=steer_seeds, steer_seed_base=steer_seed_base,
+    cfg = EvalConfig(checkpoint=checkpoint or PolicyDir.embedded().root, seeds=seeds, steer_seeds=steer_seeds, steer_seed_base=steer_seed_base,
                      tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), language_seeds=language_seeds,
                      execute=execute, max_steps=max_steps, grammar=grammar, sampling="sample" if sample else "greedy",
                      temperature=temperature, top_p=top_p, sample_first=sample_first, sample_chunks=sample_chunks,
@@ -391,11 +389,11 @@ def diagnose(
     out: Annotated[Optional[Path], typer.Option(help="Directory for diagnose.json and rows.jsonl.")] = None,
 ) -> None:
     """Coupling and commitment: two quick diagnostics that predict steered SIR (see docs/embedded-policy.md)."""
-    from tokensteer_policy.settings import EMBEDDED_DIR
+    from tokensteer_policy.policy_dir import PolicyDir
 
     from .training.diagnose import DiagnoseConfig, diagnose as run_diagnose
 
-    cfg = DiagnoseConfig(checkpoint=checkpoint or EMBEDDED_DIR, coupling_seeds=coupling_seeds,
+    cfg = DiagnoseConfig(checkpoint=checkpoint or PolicyDir.embedded().root, coupling_seeds=coupling_seeds,
                          commitment_seeds=commitment_seeds,
                          distances=tuple(float(d) for d in distances.split(",") if d.strip()), w=w,
                          magnitude=magnitude, execute=execute, workers=workers, out=out)
@@ -451,11 +449,9 @@ def experiment(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 
-    sampling = {}
-    if sample_first is not None:
-        sampling = {"sampling": "sample", "sample_first": str(sample_first), "seed": "0"}
-        if sample_chunks is not None:
-            sampling["sample_chunks"] = str(sample_chunks)
+    from .client import Sampling
+
+    sampling = Sampling("sample", first=sample_first, chunks=sample_chunks, seed=0) if sample_first is not None else None
     try:
         params = Params(trials=trials, seed_base=seed_base, max_steps=max_steps, paper=paper,
                         conditions=tuple(Condition.parse(c) for c in condition or ()))
@@ -463,13 +459,15 @@ def experiment(
         raise typer.BadParameter(str(exc)) from None
     options = DeploymentOptions(policy=policy, execute=execute, real_time=real_time, sampling=sampling,
                                 connect=[connect] if connect else None, namespace=namespace)
+    from .client import DeploymentError
     from .experiments.runner import TrialError
     from .experiments.store import SettingMismatch
 
     try:
         summary = run_experiments(name, params, options, out or Path("runs/experiments") / name,
                                   fresh=fresh, report=lambda line: typer.echo(f"[experiment] {line}", err=True))
-    except (LaunchError, TrialError, SettingMismatch, ValueError) as exc:
+    except (LaunchError, DeploymentError, TrialError, SettingMismatch, ValueError) as exc:
         typer.echo(f"[experiment] stopped: {exc} (run the same command again to resume)", err=True)
         raise typer.Exit(1) from None
     typer.echo(json.dumps(summary, indent=2))
+

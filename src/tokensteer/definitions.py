@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
@@ -50,9 +50,3 @@ def load_definitions(path: Path | None = None, env: dict[str, str] | None = None
     if not out:
         raise ValueError(f"no service labelled {SERVICE_LABEL} in {path}")
     return out
-
-
-def with_keyboard(definitions: list[ServiceDefinition]) -> list[ServiceDefinition]:
-    """The same deployment with the intent service reading the keyboard plugin."""
-    return [replace(d, environment={**d.environment, "TOKENSTEER_INTENT_PLUGINS": "keyboard"}) if d.name == "intent" else d
-            for d in definitions]

@@ -11,23 +11,17 @@ and writes a summary, a top-down trajectory plot and a short video of the exteri
 from __future__ import annotations
 
 import json
-import queue
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import zenoh
 
-from tokensteer_proto import codec
-from tokensteer_proto.errors import DecodeError
-from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent, RobotState, SteeringControl
-from tokensteer_proto.robot import CONTROL_HZ
+from tokensteer_proto.messages import EpisodeEvent
 
-from .definitions import ServiceDefinition, load_definitions
-from .launcher import Launcher
+from .client import Deployment, DeploymentSettings, EpisodeWatch, IntentSetup, PolicySetup, SimSetup
+
 
 @dataclass
 class DemoOptions:
@@ -51,103 +45,43 @@ class DemoOptions:
     real_time: bool = True
 
 
-@dataclass
-class DemoResult:
-    event: EpisodeEvent | None = None
-    states: list[RobotState] = field(default_factory=list)
-    traces: list[DecodeTrace] = field(default_factory=list)
-    recorded: Path | None = None
-
-    @property
-    def forced_tokens(self) -> int:
-        return int(sum(int(t.forced.sum()) for t in self.traces))
-
-    @property
-    def total_tokens(self) -> int:
-        return int(sum(len(t.ids) for t in self.traces))
-
-
-def policy_environment() -> tuple[dict[str, str], str]:
-    """Policy settings for the demo and a line saying which model it is."""
-    from tokensteer_policy.settings import EMBEDDED_DIR
-
-    if (EMBEDDED_DIR / "checkpoint" / "config.json").is_file():
-        return ({"TOKENSTEER_BACKEND": "embedded"},
-                f"embedded policy {EMBEDDED_DIR} (trained in this sim; see docs/embedded-policy.md)")
-    return ({"TOKENSTEER_BACKEND": "tiny"},
-            "NOT BUILT YET: no trained embedded policy is shipped; the policy service runs a RANDOMLY "
-            "initialised tiny pi0-FAST, so apart from the steered tokens its motion is meaningless")
+def demo_settings(options: DemoOptions, policy: PolicySetup | None = None, sim: SimSetup | None = None) -> DeploymentSettings:
+    """The deployment `tokensteer up` starts, set for the demo: the scripted user steers the first
+    `steer_s` seconds, the sim records; --fast puts every service on the sim's clock and the sim in
+    lockstep, so the fast episode is the 15 Hz one. `policy` and `sim` replace the demo's own."""
+    intent = IntentSetup(plugins=("scripted",), magnitude=options.magnitude,
+                         plugin_options={"scripted": {"script": f"{options.steer_s} {options.direction}", "on_episode": True}})
+    policy = policy or PolicySetup()
+    policy = PolicySetup(policy=policy.policy, tiny=policy.tiny, window_start=options.window_start,
+                         window_width=options.window_width, execute_steps=policy.execute_steps, sampling=policy.sampling,
+                         infer_max_wait_s=policy.infer_max_wait_s)
+    sim = sim or SimSetup(record_root=options.out_dir / "recordings", real_time=options.real_time,
+                          execute_steps=options.execute_steps)
+    return DeploymentSettings(intent=intent, policy=policy, sim=sim, sim_time=not options.real_time,
+                              namespace=f"demo-{int(time.time())}")
 
 
-def demo_definitions(options: DemoOptions, policy_env: dict[str, str]) -> list[ServiceDefinition]:
-    script = f"{options.steer_s} {options.direction}"
-    overrides = {
-        "intent": {
-            "TOKENSTEER_INTENT_PLUGINS": "scripted",
-            "TOKENSTEER_PLUGIN_OPTIONS": json.dumps({"scripted": {"script": script, "on_episode": True}}),
-            "TOKENSTEER_FILTER__MAGNITUDE": str(options.magnitude),
-        },
-        "kinematics": {},
-        "policy": {**policy_env, "TOKENSTEER_WINDOW_START": str(options.window_start),
-                   "TOKENSTEER_WINDOW_WIDTH": str(options.window_width)},
-        "sim": {
-            "TOKENSTEER_RECORD": "true", "TOKENSTEER_RECORD_ROOT": str((options.out_dir / "recordings").resolve()),
-            "TOKENSTEER_REAL_TIME": str(options.real_time).lower(),
-        },
-    }
-    if options.execute_steps is not None:
-        overrides["sim"]["TOKENSTEER_EXECUTE_STEPS"] = str(options.execute_steps)
-    return [replace(d, environment={**d.environment, **overrides.get(d.name, {})}) for d in load_definitions()]
-
-
-def watch_episode(session: zenoh.Session, keys: Keys, options: DemoOptions, report: Callable[[str], None]) -> DemoResult:
+def watch_episode(dep: Deployment, options: DemoOptions, report: Callable[[str], None]) -> EpisodeWatch:
     """Start the episode and collect states, traces and events until it ends and is recorded."""
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-    subs = [session.declare_subscriber(k, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())))
-            for k in (keys.robot_state, keys.policy_trace, keys.sim_events)]
-    time.sleep(0.5)  # let the subscriptions reach the router
-    control = SteeringControl.now("demo", 1, enabled=True, window_start=options.window_start, window_width=options.window_width)
-    session.put(keys.policy_control, codec.encode(control))
-    command = EpisodeCommand.now("demo", 2, action="start", task="block_bowl", seed=options.seed, max_steps=options.max_steps)
-    replies = list(session.get(keys.sim_episode, payload=codec.encode(command), timeout=30.0))
-    if not replies or replies[0].err is not None:
-        raise RuntimeError(f"the sim did not start the episode: {replies[0].err.payload.to_string() if replies else 'no reply'}")
-    started = codec.decode(replies[0].ok.payload.to_bytes(), EpisodeEvent)
-    d = started.detail
-    report(f"episode {started.episode_id} started: {started.instruction!r}; cameras {d.get('width')}x{d.get('height')}, "
-           f"{d.get('execute_steps')} actions a chunk; steering {options.direction} at {options.magnitude} m/s for "
-           f"{options.steer_s} s, window b={options.window_start} w={options.window_width}")
-    result = DemoResult()
-    deadline = time.monotonic() + options.max_steps / CONTROL_HZ * 4 + 120
-    models = {keys.robot_state: RobotState, keys.policy_trace: DecodeTrace, keys.sim_events: EpisodeEvent}
-    while time.monotonic() < deadline and result.recorded is None:
-        try:
-            key, payload = inbox.get(timeout=0.5)
-        except queue.Empty:
-            continue
-        try:
-            msg = codec.decode(payload, models[key])
-        except DecodeError:
-            continue
-        if isinstance(msg, RobotState) and msg.episode_id == started.episode_id:
-            result.states.append(msg)
-        elif isinstance(msg, DecodeTrace) and msg.episode_id == started.episode_id:
-            result.traces.append(msg)
-        elif isinstance(msg, EpisodeEvent) and msg.episode_id == started.episode_id:
-            if msg.kind in ("success", "timeout", "stopped", "error") and result.event is None:
-                result.event = msg
-                report(f"episode ended: {msg.kind} at step {msg.step}")
-            elif msg.kind == "recorded":
-                result.recorded = Path(str(msg.detail["path"]))
-            elif msg.kind in ("hold", "resumed"):
-                report(f"sim {msg.kind}: {msg.detail.get('reason', '')}")
-    for s in subs:
-        s.undeclare()
-    return result
+    with dep.stream() as stream:
+        dep.set_control(enabled=True, window_start=options.window_start, window_width=options.window_width)
+        started = dep.start_episode("block_bowl", options.seed, max_steps=options.max_steps)
+        d = started.detail
+        report(f"episode {started.episode_id} started: {started.instruction!r}; cameras {d.get('width')}x{d.get('height')}, "
+               f"{d.get('execute_steps')} actions a chunk; steering {options.direction} at {options.magnitude} m/s for "
+               f"{options.steer_s} s, window b={options.window_start} w={options.window_width}")
+
+        def said(event: EpisodeEvent) -> None:
+            if event.kind in ("success", "timeout", "stopped", "error"):
+                report(f"episode ended: {event.kind} at step {event.step}")
+            elif event.kind in ("hold", "resumed"):
+                report(f"sim {event.kind}: {event.detail.get('reason', '')}")
+
+        return dep.watch(stream, started, max_steps=options.max_steps, until_recorded=True, on_event=said)
 
 
-def summarise(result: DemoResult, options: DemoOptions, model_line: str) -> dict:
-    detail = dict(result.event.detail) if result.event else {}
+def summarise(result: EpisodeWatch, options: DemoOptions, model_line: str) -> dict:
+    detail = dict(result.end.detail) if result.end else {}
     steered = [t for t in result.traces if t.forced.any()]
     return {
         "model": model_line,
@@ -156,8 +90,8 @@ def summarise(result: DemoResult, options: DemoOptions, model_line: str) -> dict
         "picked_block_colour": detail.get("picked"),
         "steered_block_picked": detail.get("picked_direction") == options.direction,
         "success": bool(detail.get("success", False)),
-        "end": result.event.kind if result.event else "no end event",
-        "steps": result.event.step if result.event else None,
+        "end": result.end.kind if result.end else "no end event",
+        "steps": result.end.step if result.end else None,
         "chunks": detail.get("chunks"),
         "holds": detail.get("holds"),
         "path_efficiency": detail.get("path_efficiency"),
@@ -168,7 +102,7 @@ def summarise(result: DemoResult, options: DemoOptions, model_line: str) -> dict
     }
 
 
-def save_plot(result: DemoResult, options: DemoOptions, path: Path) -> None:
+def save_plot(result: EpisodeWatch, options: DemoOptions, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -224,18 +158,11 @@ def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dic
     if options.direction not in DIRECTIONS:
         raise ValueError(f"direction must be one of {tuple(DIRECTIONS)}")
     options.out_dir.mkdir(parents=True, exist_ok=True)
-    policy_env, model_line = policy_environment()
-    report(f"policy: {model_line}")
-    # --fast: every service on the sim's clock and the sim in lockstep, so the fast episode is the 15 Hz one
-    launcher = Launcher(demo_definitions(options, policy_env), namespace=f"demo-{int(time.time())}", report=report,
-                        sim_time=not options.real_time)
-    try:
-        launcher.start()
-        with zenoh.open(launcher.client_settings().to_config()) as session:
-            result = watch_episode(session, launcher.keys, options, report)
-    finally:
-        launcher.stop()
-    summary = summarise(result, options, model_line)
+    dep = Deployment(demo_settings(options), report=report, sender="demo")
+    report(f"policy: {dep.model}")
+    with dep:
+        result = watch_episode(dep, options, report)
+    summary = summarise(result, options, dep.model)
     (options.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     save_plot(result, options, options.out_dir / "trajectory.png")
     summary["trajectory_plot"] = str(options.out_dir / "trajectory.png")

@@ -193,6 +193,19 @@ class Launcher:
             return self.secure.client_settings(OPERATOR, self.router_endpoints)
         return client_settings(self.router_endpoints)
 
+    @property
+    def processes(self) -> dict[str, subprocess.Popen]:
+        """Every process started so far by name, the router as `router` (running or exited)."""
+        procs: dict[str, subprocess.Popen] = dict(self._procs)
+        if self._router is not None:
+            procs["router"] = self._router
+        return procs
+
+    @property
+    def connected(self) -> bool:
+        """The launcher's own Zenoh session is open (between a start and its stop)."""
+        return self._session is not None
+
     def _save_state(self) -> RunState:
         pids = {n: p.pid for n, p in self._procs.items()} | {"router": self._router.pid}
         state = RunState(self.keys.namespace, self.router_endpoints, os.getpid(), pids, str(self.log_dir),

@@ -13,29 +13,23 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import select
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import zenoh
+from tokensteer_proto.messages import DecodeTrace, DirectionIntent, EpisodeEvent, RobotState
 
-from tokensteer_proto import codec
-from tokensteer_proto.errors import DecodeError
-from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import (DecodeTrace, DirectionIntent, EpisodeCommand, EpisodeEvent, PolicySpec, RobotState,
-                                      SteeringControl)
-
-from .definitions import ServiceDefinition, load_definitions
-from .launcher import Launcher, client_settings, state_dir
+from .client import (END_KINDS, Deployment, DeploymentError, DeploymentSettings, IntentSetup, PolicySetup, SimSetup,
+                     ViewSetup)
+from .launcher import state_dir
 from .terminal import Terminal, split_keys
 
 HELP = "arrows/WASD move, R up, F down, space release | t: token steering on/off, n: next episode, q: quit"
-ENDS = ("success", "timeout", "stopped", "error")
+ENDS = END_KINDS
 
 
 @dataclass
@@ -59,7 +53,8 @@ class SteerOptions:
     """Side of the camera images shown in the view (the policy itself sees its own size)."""
     out_dir: Path = Path("runs/steer")
     """Where the session summary and each episode's .rrd go."""
-    startup_timeout_s: float = 180.0
+    startup_timeout_s: float | None = None
+    """None: the one default (`client.default_startup_timeout_s`)."""
 
 
 @dataclass
@@ -80,22 +75,21 @@ class EpisodeTally:
     """Each steering key press (start or change of direction) to the first action steered that way."""
 
 
-def steer_definitions(options: SteerOptions, fifo: Path, policy_env: dict[str, str], rrd_dir: Path) -> list[ServiceDefinition]:
-    """The services as `up` starts them, set for a person at the keyboard, plus the view."""
-    overrides = {
-        "intent": {"TOKENSTEER_INTENT_PLUGINS": "keyboard",
-                   "TOKENSTEER_PLUGIN_OPTIONS": json.dumps({"keyboard": {"input": str(fifo)}}),
-                   "TOKENSTEER_FILTER__MAGNITUDE": str(options.magnitude)},
-        "policy": {**policy_env, "TOKENSTEER_WINDOW_START": str(options.window_start),
-                   "TOKENSTEER_WINDOW_WIDTH": str(options.window_width)},
-        "sim": {"TOKENSTEER_INTERRUPT_ON_STEERING": str(options.interrupt).lower(), "TOKENSTEER_VIEW_SIZE": str(options.view_size),
-                "TOKENSTEER_POLICY_SPEC_TIMEOUT_S": "5", "TOKENSTEER_MAX_STEPS": str(options.max_steps)},
-    }
-    defs = [replace(d, environment={**d.environment, **overrides.get(d.name, {})}) for d in load_definitions()]
-    view = ServiceDefinition("view", ["python", "-m", "tokensteer_view"], {
-        "TOKENSTEER_VIEWER": options.viewer, "TOKENSTEER_GRPC_PORT": str(options.grpc_port),
-        "TOKENSTEER_WEB_PORT": str(options.web_port), "TOKENSTEER_SAVE_DIR": str(rrd_dir.resolve())})
-    return [*defs, view]
+def steer_settings(options: SteerOptions, fifo: Path, namespace: str, *, view: bool = True,
+                   sim: SimSetup | None = None, policy: PolicySetup | None = None) -> DeploymentSettings:
+    """The services as `up` starts them, set for a person at the keyboard (the keyboard plugin
+    reading `fifo`), plus the view. `sim` and `policy` add to (replace) the steering session's own."""
+    sim = sim or SimSetup()
+    policy = policy or PolicySetup()
+    return DeploymentSettings(
+        intent=IntentSetup(plugins=("keyboard",), plugin_options={"keyboard": {"input": str(fifo)}}, magnitude=options.magnitude),
+        policy=PolicySetup(policy=policy.policy, tiny=policy.tiny, window_start=options.window_start,
+                           window_width=options.window_width, infer_max_wait_s=policy.infer_max_wait_s),
+        sim=SimSetup(interrupt_on_steering=options.interrupt, view_size=options.view_size, policy_spec_timeout_s=5,
+                     max_steps=options.max_steps, chunk_timeout_s=sim.chunk_timeout_s),
+        view=ViewSetup(viewer=options.viewer, grpc_port=options.grpc_port, web_port=options.web_port,
+                       save_dir=options.out_dir / "rrd") if view else None,
+        namespace=namespace, startup_timeout_s=options.startup_timeout_s, state_file=state_dir() / "up.json")
 
 
 class KeyPipe:
@@ -122,21 +116,15 @@ class KeyPipe:
 class Session:
     """Episode control, the status line and the tally, driven by what arrives over Zenoh."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, options: SteerOptions, say: Callable[[str], None]) -> None:
-        self.z, self.keys, self.options, self.say = session, keys, options, say
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        models = {keys.robot_state: RobotState, keys.policy_trace: DecodeTrace, keys.sim_events: EpisodeEvent,
-                  keys.intent_direction: DirectionIntent}
-        self._models = models
-        self._subs = [session.declare_subscriber(k, lambda s: self.inbox.put((str(s.key_expr), s.payload.to_bytes())))
-                      for k in models]
+    def __init__(self, deployment: Deployment, options: SteerOptions, say: Callable[[str], None]) -> None:
+        self.dep, self.options, self.say = deployment, options, say
+        self.stream = deployment.stream(("state", "trace", "events", "intent"))
         self.episodes: list[EpisodeTally] = []
         self.intent: DirectionIntent | None = None
         self.state: RobotState | None = None
         self.trace: DecodeTrace | None = None
         self.steering = True
         self.seed = options.seed
-        self._seq = 0
         self._pressed: tuple[float, str] | None = None
         """(when, direction) of the last steering key press not yet seen executed."""
         self._key_at = 0.0
@@ -153,37 +141,14 @@ class Session:
     def current(self) -> EpisodeTally | None:
         return self.episodes[-1] if self.episodes else None
 
-    def _put(self, key: str, msg) -> None:
-        self.z.put(key, codec.encode(msg))
-
-    def _command(self, action: str, **fields) -> EpisodeEvent:
-        self._seq += 1
-        cmd = EpisodeCommand.now("steer", self._seq, action=action, **fields)
-        for reply in self.z.get(self.keys.sim_episode, payload=codec.encode(cmd), timeout=30.0):
-            if reply.ok is not None:
-                return codec.decode(reply.ok.payload.to_bytes(), EpisodeEvent)
-            raise RuntimeError(f"the sim refused to {action}: {reply.err.payload.to_string()}")
-        raise RuntimeError(f"the sim did not answer {action} within 30 s")
-
-    def wait_for_policy(self, timeout_s: float = 120.0) -> PolicySpec:
-        """Ask the policy for its spec until it answers (the sim follows the spec at each start)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for reply in self.z.get(self.keys.policy_spec, timeout=2.0):
-                if reply.ok is not None:
-                    return codec.decode(reply.ok.payload.to_bytes(), PolicySpec)
-        raise RuntimeError(f"the policy did not answer its spec within {timeout_s:.0f} s")
-
     def _send_control(self) -> None:
         o = self.options
-        self._seq += 1
-        self._put(self.keys.policy_control, SteeringControl.now("steer", self._seq, enabled=self.steering,
-                                                                window_start=o.window_start, window_width=o.window_width))
+        self.dep.set_control(enabled=self.steering, window_start=o.window_start, window_width=o.window_width)
 
     def start(self) -> None:
         o = self.options
         self._send_control()
-        ev = self._command("start", task=o.task, seed=self.seed, max_steps=o.max_steps)
+        ev = self.dep.start_episode(o.task, self.seed, max_steps=o.max_steps)
         self.episodes.append(EpisodeTally(ev.episode_id, self.seed))
         self.trace = None
         self.say(f"episode {len(self.episodes)}: {o.task} seed {self.seed}: {ev.instruction!r} "
@@ -193,7 +158,7 @@ class Session:
         """End the running episode (its reply is its end event)."""
         ep = self.current
         if ep is not None and ep.result == "running":
-            self._ended(ep, self._command("stop"))
+            self._ended(ep, self.dep.stop_episode())
 
     def next(self) -> None:
         self.stop()
@@ -207,15 +172,7 @@ class Session:
 
     def pump(self) -> None:
         """Handle everything that arrived."""
-        while True:
-            try:
-                key, payload = self.inbox.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                msg = codec.decode(payload, self._models[key])
-            except DecodeError:
-                continue
+        for msg in self.stream.drain():
             self._on(msg)
 
     def _on(self, msg) -> None:
@@ -274,12 +231,13 @@ class Session:
         self.pump()
         try:
             self.stop()
-        except RuntimeError as exc:
+        except DeploymentError as exc:
             self.say(f"[steer] {exc}")
-        time.sleep(0.3)  # the last trace comes on the policy's next tick
+        last = self.stream.get(0.3)  # the last trace comes on the policy's next tick
+        if last is not None:
+            self._on(last)
         self.pump()
-        for s in self._subs:
-            s.undeclare()
+        self.stream.close()
 
 
 def format_summary(summary: dict) -> str:
@@ -295,47 +253,43 @@ def format_summary(summary: dict) -> str:
 
 def run_steer(options: SteerOptions, stop: threading.Event) -> dict:
     """The interactive session; returns its summary (also written to `out_dir/session.json`)."""
-    from .demo import policy_environment
-
     namespace = f"steer-{uuid.uuid4().hex[:8]}"
     options.out_dir.mkdir(parents=True, exist_ok=True)
     run_dir = state_dir() / "runs" / namespace
     run_dir.mkdir(parents=True, exist_ok=True)
     pipe = KeyPipe(run_dir / "keys.fifo")
-    policy_env, model_line = policy_environment()
+    settings = steer_settings(options, pipe.path, namespace)
+    session = None
     with Terminal() as term:
-        term.say(f"[steer] policy: {model_line}")
-        launcher = Launcher(steer_definitions(options, pipe.path, policy_env, options.out_dir / "rrd"), namespace=namespace,
-                            startup_timeout_s=options.startup_timeout_s, report=lambda line: term.say(f"[steer] {line}"))
-        session = None
+        dep = Deployment(settings, report=lambda line: term.say(f"[steer] {line}"), sender="steer")
+        term.say(f"[steer] policy: {dep.model}")
         try:
-            state = launcher.start()
-            state.save(state_dir() / "up.json")  # `tokensteer status` and `down` find this session
+            dep.start()  # `tokensteer status` and `down` find this session (its state file)
             term.say(f"[steer] view: {view_where(options)}")
-            with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as z:
-                session = Session(z, launcher.keys, options, term.say)
-                session.wait_for_policy()
-                term.say(f"[steer] {HELP}")
-                session.start()
-                while not stop.is_set():
-                    ready, _, _ = select.select([term.fd], [], [], 0.1)
-                    if ready:
-                        data = term.read()
-                        if not data:
-                            break
-                        for command in split_keys(data, session.forward(pipe.write)):
-                            if command == "quit":
-                                stop.set()
-                            elif command == "next":
-                                session.next()
-                            elif command == "toggle":
-                                session.toggle()
-                    session.pump()
-                    term.status(session.status_line())
-                session.finish()
+            session = Session(dep, options, term.say)
+            dep.policy_spec()  # the sim follows the spec at each start
+            term.say(f"[steer] {HELP}")
+            session.start()
+            while not stop.is_set():
+                ready, _, _ = select.select([term.fd], [], [], 0.1)
+                if ready:
+                    data = term.read()
+                    if not data:
+                        break
+                    for command in split_keys(data, session.forward(pipe.write)):
+                        if command == "quit":
+                            stop.set()
+                        elif command == "next":
+                            session.next()
+                        elif command == "toggle":
+                            session.toggle()
+                session.pump()
+                term.status(session.status_line())
+            session.finish()
         finally:
-            launcher.stop()
-            (state_dir() / "up.json").unlink(missing_ok=True)
+            dep.stop()
+            if settings.state_file is not None:
+                settings.state_file.unlink(missing_ok=True)
             pipe.close()
     summary = session.summary() if session is not None else {"task": options.task, "episodes": [], "successes": 0,
                                                               "key_to_steered_action_ms": {"n": 0, "median": None}}

@@ -113,10 +113,10 @@ class Deployment:
 
     # ----- processes --------------------------------------------------------------------------
     def pid(self, name: str) -> int:
-        return self.launcher._router.pid if name == "router" else self.launcher._procs[name].pid
+        return self.launcher.processes[name].pid
 
     def running(self, name: str) -> bool:
-        return self.launcher._procs[name].poll() is None
+        return self.launcher.processes[name].poll() is None
 
     def restart(self, name: str):
         """Restart through the launcher's request path (the one `tokensteer restart` uses); the
@@ -158,10 +158,11 @@ class Deployment:
     def restore(self) -> None:
         """Bring the deployment back after a test, whatever it did: thaw every process, restart
         any that is gone, so that one failure does not fail the tests after it."""
-        for name in self.launcher._procs:
+        services = [n for n in self.launcher.processes if n != "router"]
+        for name in services:
             if self.running(name):
                 os.kill(self.pid(name), signal.SIGCONT)
-        for name in list(self.launcher._procs):
+        for name in services:
             if not self.running(name):
                 self.lines.append(f"{time.time():.3f} [restore] restarting {name}")
                 self.restart(name)

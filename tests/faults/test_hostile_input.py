@@ -36,7 +36,7 @@ from . import hostile
 from .conftest import WAIT_S, Deployment, Measurements
 
 # the first test also waits for the session's deployment to start (up to the start deadline)
-pytestmark = pytest.mark.timeout(startup_timeout_s() + 300)
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(startup_timeout_s() + 300)]
 
 SERVICES = ("kinematics", "intent", "policy", "sim")
 

@@ -24,7 +24,7 @@ from tokensteer_proto.settings import startup_timeout_s
 from .conftest import INTENT_HOLD_S, STEERING_TTL_S, WAIT_S, Deployment, Measurements
 
 # the first test also waits for the session's deployment to start (up to the start deadline)
-pytestmark = pytest.mark.timeout(startup_timeout_s() + 300)
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(startup_timeout_s() + 300)]
 
 SURVIVORS = ("kinematics", "intent", "policy", "sim")
 TRACE_LAG_S = 1.0

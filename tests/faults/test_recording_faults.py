@@ -14,7 +14,7 @@ import pytest
 
 from .conftest import WAIT_S, Deployment, Measurements
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
+pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(1200)]
 
 
 def test_records_are_complete_or_absent_across_policy_and_sim_faults(recording_deployment: Deployment, measured: Measurements) -> None:

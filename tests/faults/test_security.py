@@ -36,7 +36,7 @@ from .conftest import Measurements
 
 # `slow`: a second, secured deployment (another torch import for its policy: minutes on a loaded
 # 2-core box); run with ./run test tests/faults/test_security.py -m slow
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(startup_timeout_s() + 600)]
+pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(startup_timeout_s() + 600)]
 REPO = Path(__file__).resolve().parents[2]
 
 

@@ -21,6 +21,8 @@ from tokensteer_proto.settings import startup_timeout_s
 from .conftest import PERIOD, Deployment, Measurements
 from .test_hostile_input import _rss_kib
 
+pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
+
 SERVICES = ("kinematics", "intent", "policy", "sim")
 LONG_S = int(os.environ.get("TOKENSTEER_SOAK_S", 1800))
 

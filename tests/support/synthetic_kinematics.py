@@ -1,6 +1,7 @@
-"""Synthetic data for tests and benchmarks: reachable poses, steering chunks, a fitted spec.
+"""Synthetic kinematics data for tests and benchmarks: reachable poses, steering chunks, a fitted spec.
 
-Nothing here is used by the service itself; a real policy publishes its own spec.
+Test data, not service code (a real policy publishes its own spec): importable by the tests
+(`pythonpath` in pyproject.toml) and by the benchmarks (which put `tests/support` on their path).
 """
 
 from __future__ import annotations
@@ -12,10 +13,10 @@ import numpy as np
 
 from tokensteer_proto import fast, robot
 from tokensteer_proto.messages import NormStats, PolicySpec
-from tokensteer_proto.normalize import Normalizer
+from tokensteer_proto.normalize import Normalizer, quantile_stats
 
-from .model import PandaModel, default_model
-from .steering import Limits, joint_velocity
+from tokensteer_kinematics.model import PandaModel, default_model
+from tokensteer_kinematics.steering import Limits, joint_velocity
 
 WORKSPACE_LOW = np.array([0.30, -0.35, 0.10])
 WORKSPACE_HIGH = np.array([0.70, 0.35, 0.55])
@@ -71,10 +72,8 @@ def synthetic_policy_spec(seed: int = 0, n: int = 1500, *, data: Literal["steeri
     rng = np.random.default_rng(seed)
     make = steering_raw_chunks if data == "steering" else smooth_raw_chunks
     raw = make(rng, n, 10)
-    flat = raw.reshape(-1, raw.shape[-1])
-    q01, q99 = np.quantile(flat, 0.01, axis=0), np.quantile(flat, 0.99, axis=0)
-    q01[7], q99[7] = 0.0, 1.0
-    stats = NormStats(q01=q01, q99=q99)
+    q = quantile_stats(raw.reshape(-1, raw.shape[-1]), gripper=7)
+    stats = NormStats(q01=q["q01"], q99=q["q99"])
     norm = Normalizer("quantile", stats, 8)
     tok = fast.FastTokenizer.fit(norm.normalize(raw), scale=scale, vocab_size=vocab_size)
     return PolicySpec(stamp=time.time(), seq=0, sender=sender, spec_version=spec_version, horizon=10, action_dim=8,

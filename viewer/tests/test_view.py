@@ -17,12 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 from tokensteer_proto import codec
-from tokensteer_proto.messages import CameraFrames, EpisodeCommand, EpisodeEvent
+from tokensteer_proto.messages import CameraFrames
 
-from tokensteer.demo import DemoOptions, demo_definitions
-from tokensteer.launcher import Launcher, client_settings
+from tokensteer.client import Deployment, PolicySetup, SimSetup
+from tokensteer.demo import DemoOptions, demo_settings
 from tokensteer_proto.testing import free_port, unique_namespace
 
 # Deadlines catch hangs; on a loaded 2-core box five processes importing torch and rerun take minutes
@@ -33,7 +32,7 @@ MATCH = 0.85
 """camera_match above which the camera image is on the screen (a real rerun rendering scored 0.95-0.98, an
 empty viewer 0.45)."""
 """Episode length: long enough for the arm to move even when each decode takes a second."""
-pytestmark = pytest.mark.timeout(1800)
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(1800)]
 _spec = importlib.util.spec_from_file_location("cdp_screenshot", Path(__file__).parents[2] / "tests/support/cdp_screenshot.py")
 cdp = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(cdp)
@@ -123,44 +122,41 @@ def recorded(tmp_path_factory) -> Recorded:
     options = DemoOptions(direction="left", steer_s=3.0, max_steps=STEPS, out_dir=tmp)  # 3 s: several chunks even at 1 s a decode
     # a decode on a starved CPU can take a second: past the sim's 0.5 s chunk deadline the arm holds (as it
     # should) and the path would not move, so the deadlines are raised for this test
-    sim_env = {"TOKENSTEER_RECORD": "false", "TOKENSTEER_VIEW_HZ": "5", "TOKENSTEER_VIEW_SIZE": "48",
-               "TOKENSTEER_WIDTH": "32", "TOKENSTEER_HEIGHT": "32", "TOKENSTEER_CHUNK_TIMEOUT_S": "3.0"}
-    defs = [replace(d, environment={**d.environment, **sim_env}) if d.name == "sim" else d
-            for d in demo_definitions(options, {"TOKENSTEER_BACKEND": "tiny", "TOKENSTEER_INFER_MAX_WAIT_S": "2.0"})]
+    settings = demo_settings(options, policy=PolicySetup(tiny=True, infer_max_wait_s=2.0),
+                             sim=SimSetup(record=False, view_hz=5, view_size=48, camera_size=32, chunk_timeout_s=3.0))
+    settings = replace(settings, namespace=unique_namespace("view"), startup_timeout_s=STARTUP_S)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("TOKENSTEER_STATE_DIR", str(tmp / "state"))
-        launcher = Launcher(defs, namespace=unique_namespace("view"), startup_timeout_s=STARTUP_S, report=lambda _: None)
+        dep = Deployment(settings, report=lambda _: None, sender="test")
         view = None
         try:
-            launcher.start()
+            dep.start()
             save, log = tmp / "rrd", tmp / "view.log"
             grpc, web = free_port(), free_port()
             with open(log, "w") as out:
-                view = subprocess.Popen([sys.executable, "-m", "tokensteer", "view", "--connect", launcher.router_endpoints[0],
-                                         "--namespace", launcher.keys.namespace, "--viewer", "web", "--grpc-port", str(grpc),
+                view = subprocess.Popen([sys.executable, "-m", "tokensteer", "view", "--connect", dep.router_endpoints[0],
+                                         "--namespace", dep.keys.namespace, "--viewer", "web", "--grpc-port", str(grpc),
                                          "--web-port", str(web), "--save-dir", str(save)], stdout=out, stderr=subprocess.STDOUT)
             frames: list[CameraFrames] = []
             shot, shot_error = None, None
-            with zenoh.open(client_settings(launcher.router_endpoints).to_config()) as session:
-                sub = session.declare_subscriber(launcher.keys.sim_cameras, lambda s: frames.append(
-                    codec.decode(s.payload.to_bytes(), CameraFrames)))
-                _wait(lambda: list(session.liveliness().get(launcher.keys.alive("view"), timeout=1.0)), STARTUP_S,
-                      "the view alive", view, log)
-                cmd = EpisodeCommand.now("test", 1, action="start", task="block_bowl", seed=1, max_steps=STEPS)
-                reply = next(iter(session.get(launcher.keys.sim_episode, payload=codec.encode(cmd), timeout=30)))
-                started = codec.decode(reply.ok.payload.to_bytes(), EpisodeEvent)
-                # the view says so once the episode's end is in its file (flushed)
-                _wait(lambda: _logged(log, "episode recorded", episode=started.episode_id), EPISODE_S, "the episode recorded",
-                      view, log)
-                if cdp.chromium_path() is not None:  # the viewer a person opens over SSH, in a real browser
-                    url = next(json.loads(l)["web"] for l in log.read_text().splitlines() if l.startswith("{") and '"web"' in l)
-                    shot = tmp / "view.png"
-                    try:
-                        cdp.screenshot(url, shot, wait_s=5.0, size=(1280, 800), timeout_s=SCREENSHOT_S,
-                                       until=lambda png: camera_match(png, frames[-1].exterior_image) > MATCH)
-                    except Exception as exc:  # reported by the screenshot's own test
-                        shot_error = f"{type(exc).__name__}: {exc}"
-                sub.undeclare()
+            session = dep.session
+            sub = session.declare_subscriber(dep.keys.sim_cameras, lambda s: frames.append(
+                codec.decode(s.payload.to_bytes(), CameraFrames)))
+            _wait(lambda: list(session.liveliness().get(dep.keys.alive("view"), timeout=1.0)), STARTUP_S,
+                  "the view alive", view, log)
+            started = dep.start_episode("block_bowl", 1, max_steps=STEPS)
+            # the view says so once the episode's end is in its file (flushed)
+            _wait(lambda: _logged(log, "episode recorded", episode=started.episode_id), EPISODE_S, "the episode recorded",
+                  view, log)
+            if cdp.chromium_path() is not None:  # the viewer a person opens over SSH, in a real browser
+                url = next(json.loads(l)["web"] for l in log.read_text().splitlines() if l.startswith("{") and '"web"' in l)
+                shot = tmp / "view.png"
+                try:
+                    cdp.screenshot(url, shot, wait_s=5.0, size=(1280, 800), timeout_s=SCREENSHOT_S,
+                                   until=lambda png: camera_match(png, frames[-1].exterior_image) > MATCH)
+                except Exception as exc:  # reported by the screenshot's own test
+                    shot_error = f"{type(exc).__name__}: {exc}"
+            sub.undeclare()
         finally:
             if view is not None:
                 view.send_signal(signal.SIGTERM)
@@ -169,7 +165,7 @@ def recorded(tmp_path_factory) -> Recorded:
                 except subprocess.TimeoutExpired:
                     view.kill()
                     view.wait()
-            launcher.stop()
+            dep.stop()
         files = sorted(save.glob("*.rrd"))
         assert [f.stem for f in files] == [started.episode_id]
         yield Recorded(started.episode_id, files[0], log, view.returncode, shot, shot_error,

@@ -9,6 +9,7 @@ import threading
 import time
 
 import pytest
+from tokensteer_proto.testing import wait_until
 
 from tokensteer_intent.plugin import PluginContext
 from tokensteer_plugin_keyboard import KeyboardPlugin
@@ -68,16 +69,15 @@ def test_plugin_on_a_pty_holds_releases_and_restores_the_terminal(pty_pair):
     got: list = []
     thread = threading.Thread(target=lambda: got.extend(plugin.samples()), daemon=True)
     thread.start()
+    seen = lambda kind, direction=None: [s for s in list(got) if (s.kind, s.direction) == (kind, direction)]  # noqa: E731
     os.write(master, b"d")
-    time.sleep(0.15)
-    for _ in range(5):                     # auto-repeat
-        os.write(master, b"d")
-        time.sleep(0.04)
-    time.sleep(0.25)                       # repeats stop: released by timeout
+    # the terminal's auto-repeat (a key every 40 ms) until the plugin has re-sent the held key 10 times
+    wait_until(lambda: os.write(master, b"d") and len(seen("discrete", "right")) >= 10, interval_s=0.04)
+    wait_until(lambda: seen("release"))     # repeats stop: released by its timeout
     os.write(master, b"\x1b[A")
-    time.sleep(0.05)
+    wait_until(lambda: seen("discrete", "forward"))
     os.write(master, b" ")                 # space releases at once
-    time.sleep(0.05)
+    wait_until(lambda: len(seen("release")) >= 2)
     plugin.close()
     thread.join(2)
     assert not thread.is_alive()

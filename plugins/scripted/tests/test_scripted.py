@@ -16,6 +16,7 @@ from tokensteer_plugin_scripted.plugin import event_goal
 from tokensteer_plugin_scripted.script import at, parse, read
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import EpisodeEvent, RobotState
+from tokensteer_proto.testing import wait_until
 
 
 def test_parse_file_and_inline(tmp_path):
@@ -31,14 +32,6 @@ def test_parse_file_and_inline(tmp_path):
 def test_bad_scripts_are_named(text, match):
     with pytest.raises(ValueError, match=match):
         parse(text)
-
-
-def _wait_for(condition, timeout_s: float = 30.0) -> None:
-    """Until `condition()` holds (a deadline, not a fixed sleep: a loaded box is slow)."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.01)
 
 
 def _ctx(subscriber=None) -> PluginContext:
@@ -127,18 +120,22 @@ def test_oracle_goal_from_episode_event():
 
 def test_oracle_waits_without_robot_state_and_closes_fast():
     class Nothing:
+        looks = 0
+
         def get(self):
+            self.looks += 1
             return None
 
         def age(self):
             return float("inf")
 
+    state = Nothing()
     plugin = ScriptedPlugin({"mode": "oracle", "targets": "0,0,0"})
-    plugin.start(_ctx(lambda key, model, wakes: Nothing()))
+    plugin.start(_ctx(lambda key, model, wakes: state))
     got = []
     thread = threading.Thread(target=lambda: got.extend(plugin.samples()), daemon=True)
     thread.start()
-    time.sleep(0.2)
+    wait_until(lambda: state.looks >= 3)  # it has looked at the (absent) state three times
     plugin.close()
     thread.join(1.0)
     assert not thread.is_alive() and got == []
@@ -153,29 +150,32 @@ def test_script_on_episode_plays_once_per_started_episode():
             self.event = EpisodeEvent(stamp=time.time(), seq=1, sender="sim", episode_id=episode_id, kind="started")
 
         def get(self):
+            self.looks += 1
             return self.event
 
         def age(self):
             return 0.0
 
     events = Events()
+    events.looks = 0
     plugin = ScriptedPlugin({"script": "0.1 left", "on_episode": True, "rate_hz": 50})
     plugin.start(_ctx(lambda key, model, wakes: events))
     got: list = []
     thread = threading.Thread(target=lambda: got.extend((s.kind, time.time()) for s in plugin.samples()), daemon=True)
     thread.start()
-    time.sleep(0.2)
-    assert got == []  # nothing before an episode starts
+    wait_until(lambda: events.looks >= 3)
+    assert got == []  # nothing before an episode starts (it has looked for one three times)
     t_start = time.time()
     events.start("ep-1")
-    _wait_for(lambda: got and got[-1][0] == "release")  # the 0.1 s script played out
+    wait_until(lambda: got and got[-1][0] == "release")  # the 0.1 s script played out
     first = [k for k, _ in got]
     assert first[0] == "discrete" and first[-1] == "release" and got[0][1] - t_start < 1.0
     events.start("ep-1")  # the same episode again: not replayed
-    time.sleep(0.2)
+    looked = events.looks
+    wait_until(lambda: events.looks >= looked + 3)
     assert len(got) == len(first)
     events.start("ep-2")
-    _wait_for(lambda: len(got) > len(first) and got[-1][0] == "release")
+    wait_until(lambda: len(got) > len(first) and got[-1][0] == "release")
     plugin.close()
     thread.join(5.0)
     assert [k for k, _ in got[len(first):]][-1] == "release" and len(got) > len(first)

@@ -124,6 +124,11 @@ class SimClock:
             self._cond.notify_all()
             return True
 
+    def sleeping_until(self, thread: threading.Thread) -> float | None:
+        """The sim time `thread` sleeps until on this clock; None when it is not sleeping on it."""
+        with self._cond:
+            return self._waiting.get(thread.ident) if thread.ident is not None else None
+
     def settled(self, threads: Iterable[threading.Thread], t: float) -> bool:
         """True when every live thread of `threads` that sleeps on this clock sleeps past `t`:
         none of them will do anything more at time `t`. Threads that never used it do not count."""

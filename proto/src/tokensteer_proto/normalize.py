@@ -80,3 +80,18 @@ class Normalizer:
             return np.zeros(np.shape(x), dtype=bool)
         y = (self._check(x) - self._offset) / self._scale - self._shift
         return (y < -1.0) | (y > 1.0)
+
+
+def quantile_stats(x: np.ndarray, *, gripper: int | None = None) -> dict[str, np.ndarray]:
+    """Per-dimension statistics of samples `x` (N, D) for quantile normalisation: `q01`, `q99`
+    (and `mean`, `std`, `min`, `max`, for reference). With `gripper` (a dimension index), that
+    dimension's quantiles are pinned to 0 and 1, so open and closed normalise to exactly -1 and +1
+    whatever the data's mix of the two."""
+    x = np.asarray(x)
+    if x.ndim != 2 or not len(x):
+        raise SpecMismatchError(f"quantile statistics need samples of shape (N, D), got {x.shape}")
+    out = {"q01": np.quantile(x, 0.01, axis=0), "q99": np.quantile(x, 0.99, axis=0), "mean": x.mean(axis=0),
+           "std": x.std(axis=0), "min": x.min(axis=0), "max": x.max(axis=0)}
+    if gripper is not None:
+        out["q01"][gripper], out["q99"][gripper] = 0.0, 1.0
+    return out

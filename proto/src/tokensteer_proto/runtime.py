@@ -366,6 +366,11 @@ class Service:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    @property
+    def loop_alive(self) -> bool:
+        """The service loop runs (started with `with`, not yet ended)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def listen_locators(self) -> list[str]:
         """Where this session listens (read back from the admin space; port 0 resolved)."""
         session = self._session()

@@ -10,6 +10,8 @@ import socket
 import subprocess
 import time
 import uuid
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -38,6 +40,8 @@ from .messages import (
     UserGoal,
 )
 from .settings import ServiceSettings, ZenohSettings, startup_timeout_s
+
+T = TypeVar("T")
 
 
 def unique_namespace(prefix: str = "test") -> str:
@@ -140,6 +144,39 @@ def service_env(router: list[str], namespace: str, instance: str, **extra: str) 
 LAG_S = float(os.environ.get("TOKENSTEER_TEST_LAG_S", 60))
 """Extra seconds a test allows a process on a loaded machine for what takes a second on an idle one
 (an event, a clean exit after SIGTERM, a real-time stream): a deadline for a hang, not a timing check."""
+
+
+def wait_until(condition: Callable[[], T], timeout_s: float = LAG_S, message: str | Callable[[], str] = "",
+               *, interval_s: float = 0.02) -> T:
+    """Poll `condition()` until it returns something truthy, and return that; after `timeout_s`
+    raise AssertionError with `message` (a callable is asked then, for what the test saw). The
+    one wait of the suite: a deadline for a hang, never a fixed sleep that decides a verdict."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            text = message() if callable(message) else message
+            raise AssertionError(f"not within {timeout_s:.1f} s" + (f": {text}" if text else ""))
+        time.sleep(interval_s)
+
+
+def wait_heard(session, keys, service: str, timeout_s: float = LAG_S) -> None:
+    """Until `service` is heard on `session`: declare a subscriber to its heartbeat, after every
+    other subscription, and wait for one beat. A service only sends what someone subscribed to, and
+    it learns a session's declarations in the order they were made, so then it knows every
+    subscription `session` declared before this call (what a sleep "to let subscriptions
+    propagate" used to hope for)."""
+    import threading
+
+    beat = threading.Event()
+    sub = session.declare_subscriber(keys.health(service), lambda _sample: beat.set())
+    try:
+        if not beat.wait(timeout_s):
+            raise AssertionError(f"no heartbeat of {service} within {timeout_s:.0f} s")
+    finally:
+        sub.undeclare()
 
 
 def wait_alive(session, key: str, timeout_s: float | None = None, proc: subprocess.Popen | None = None) -> None:

@@ -16,7 +16,7 @@ from tokensteer_intent.service import IntentService, IntentSettings
 from tokensteer_proto import codec
 from tokensteer_proto.messages import DirectionIntent, RawIntentSample
 from tokensteer_proto.settings import ZenohSettings
-from tokensteer_proto.testing import unique_namespace
+from tokensteer_proto.testing import LAG_S, unique_namespace, wait_heard, wait_until
 
 MODULE = textwrap.dedent('''
     import queue
@@ -70,7 +70,7 @@ def feed(tmp_path, monkeypatch):
 
 
 def _settings(ns: str, plugins: str, **kw) -> IntentSettings:
-    return IntentSettings(namespace=ns, instance="t1", intent_plugins=plugins,
+    return IntentSettings(namespace=ns, instance="t1", intent_plugins=plugins, heartbeat_s=0.2,
                           zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), **kw)
 
 
@@ -85,9 +85,9 @@ class Listener:
             self.session.declare_subscriber(svc.keys.intent_raw(), lambda s: self.raw.put(
                 codec.decode(s.payload.to_bytes(), RawIntentSample))),
         ]
-        time.sleep(0.3)  # let the subscriptions propagate
+        wait_heard(self.session, svc.keys, "intent")  # it knows these subscriptions
 
-    def next_active(self, timeout=3.0, direction=None) -> DirectionIntent:
+    def next_active(self, timeout=LAG_S, direction=None) -> DirectionIntent:
         deadline = time.time() + timeout
         while time.time() < deadline:
             _, msg = self.directions.get(timeout=max(0.01, deadline - time.time()))
@@ -95,7 +95,7 @@ class Listener:
                 return msg
         raise TimeoutError
 
-    def next_released(self, timeout=3.0) -> DirectionIntent:
+    def next_released(self, timeout=LAG_S) -> DirectionIntent:
         deadline = time.time() + timeout
         while time.time() < deadline:
             _, msg = self.directions.get(timeout=max(0.01, deadline - time.time()))
@@ -105,15 +105,6 @@ class Listener:
 
     def close(self) -> None:
         self.session.close()
-
-
-def _wait(cond, timeout=3.0):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_bad_input_is_rejected_and_the_service_keeps_running(feed):
@@ -137,7 +128,7 @@ def test_bad_input_is_rejected_and_the_service_keeps_running(feed):
                 q.put(bad)
             q.put(IntentInput.discrete("up", stamp=now + 0.2))
             assert listener.next_active(direction="up").source == "feeder"
-            assert _wait(lambda: svc.counters.snapshot().get("rejected_intent", 0) == 4)
+            assert wait_until(lambda: svc.counters.snapshot().get("rejected_intent", 0) == 4)
             q.put(IntentInput.release(stamp=now + 0.3))
             assert listener.next_released().source == "feeder"
             c = svc.counters.snapshot()
@@ -154,9 +145,9 @@ def test_a_raising_plugin_is_reported_and_the_service_survives(feed):
     with IntentService(_settings(unique_namespace(), "feeder"), eps) as svc:
         q.put(IntentInput.discrete("down"))
         q.put(RuntimeError("sensor unplugged"))
-        assert _wait(lambda: "feeder" in svc.failed)
+        assert wait_until(lambda: "feeder" in svc.failed)
         assert "sensor unplugged" in svc.failed["feeder"]
-        assert svc._thread.is_alive()
+        assert svc.loop_alive
         assert svc.counters.snapshot()["samples_in"] == 1
 
 
@@ -227,14 +218,16 @@ def test_oracle_user_reads_robot_state_and_episode_goal_over_zenoh():
         thread = threading.Thread(target=sim, daemon=True)
         thread.start()
         try:
-            time.sleep(0.3)
+            taken = svc.counters.snapshot().get("in", 0)
+            wait_until(lambda: svc.counters.snapshot().get("in", 0) >= taken + 5)  # the user has seen states
             assert not any(m.active for _, m in list(listener.directions.queue))  # no goal yet: no steering
             listener.session.put(svc.keys.sim_events, codec.encode(EpisodeEvent.now(
                 "sim.t", 1, episode_id="ep-1", kind="started", detail={"target_x": 0.5, "target_y": -0.3, "target_z": 0.3})))
             assert listener.next_active(direction="right").source == "scripted"
             ee[0] = np.array([0.5, -0.29, 0.3])  # arrived
             listener.next_released()
-            time.sleep(0.5)
+            taken = svc.counters.snapshot().get("in", 0)
+            wait_until(lambda: svc.counters.snapshot().get("in", 0) >= taken + 8)  # more states seen at the goal
             assert not any(m.active for _, m in list(listener.directions.queue))  # arrived: no more steering
         finally:
             stop.set()
@@ -263,24 +256,20 @@ def test_on_sim_time_a_clock_sync_answers_once_the_episode_user_has_acted():
             listener.session.put(svc.keys.sim_events, codec.encode(EpisodeEvent(
                 stamp=1.0, seq=1, sender="sim.t", episode_id="ep-1", kind="started",
                 detail={"user": "script", "script": "1.0 left", "magnitude": 0.8})))
-            deadline = time.monotonic() + 60  # the event in the service's inbox, however loaded the box
-            while svc.counters.snapshot().get("in", 0) <= received and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: svc.counters.snapshot().get("in", 0) > received)  # the event in the service's inbox
             sync(1.0, 0)  # the episode starts: the press is made before the reply (stamped 1.0, below;
             # the reply may overtake the publication on its way here, so wait for it to arrive)
-            while not any(m.active for _, m in list(listener.directions.queue)) and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: any(m.active for _, m in list(listener.directions.queue)))
             active = [m for _, m in list(listener.directions.queue) if m.active]
             assert active and active[0].direction == "left" and active[0].magnitude == 0.8
             assert active[0].stamp == 1.0  # stamped with sim time
             for k in range(1, 15):
-                time.sleep(0.05 if k == 7 else 0.0)  # wall-clock gaps change nothing
+                if k == 7:  # a wall-clock gap changes nothing (a pause between syncs, not a wait for anything)
+                    time.sleep(0.05)
                 sync(1.0 + k / 15, k)
             assert listener.directions.queue[-1][1].active  # 14/15 s in: still steering
             sync(2.0, 15)  # one second of sim time: released
-            while listener.directions.queue[-1][1].active and time.monotonic() < deadline:
-                time.sleep(0.01)  # the release is on its way (a reply may overtake it)
-            assert not listener.directions.queue[-1][1].active
+            wait_until(lambda: not listener.directions.queue[-1][1].active)  # the release is on its way (a reply may overtake it)
             assert listener.directions.queue[-1][1].stamp == 2.0
         finally:
             listener.close()
@@ -303,20 +292,16 @@ def test_a_started_event_wakes_the_episode_user_at_the_sync_of_its_instant():
                 assert codec.decode(replies[0].ok.payload.to_bytes(), SimTime).time == t
 
             sync(3.0)  # the user polls for an episode: it now sleeps until 3.01
-            deadline = time.monotonic() + 60
-            while not svc.clock.settled(list(svc._threads.values()), 3.0) and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: svc.plugins_settled(3.0))
             received = svc.counters.snapshot().get("in", 0)
             listener.session.put(svc.keys.sim_events, codec.encode(EpisodeEvent(
                 stamp=3.0, seq=1, sender="sim.t", episode_id="ep-2", kind="started",
                 detail={"user": "script", "script": "1.0 right"})))
-            while svc.counters.snapshot().get("in", 0) <= received and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: svc.counters.snapshot().get("in", 0) > received)
             sync(3.0)  # the episode's first instant, before the user's sleep is over
             # Made at 3.0, so before the reply (a reply may overtake a publication on the way here;
             # without the wake the press would wait for a sim time after 3.01, which never comes).
-            while not any(m.active for _, m in list(listener.directions.queue)) and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: any(m.active for _, m in list(listener.directions.queue)))
             active = [m for _, m in list(listener.directions.queue) if m.active]
             assert active and active[0].direction == "right" and active[0].stamp == 3.0
             assert svc.counters.snapshot().get("clock_sync_timeouts", 0) == 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tokensteer_proto import robot
-from tokensteer_kinematics.synthetic import synthetic_policy_spec
+from synthetic_kinematics import synthetic_policy_spec
 
 CONTROL_DT = 1.0 / robot.CONTROL_HZ
 SUBSTEPS = 33

@@ -8,7 +8,7 @@ import pytest
 from tokensteer_proto import messages, robot
 from tokensteer_kinematics.model import default_model
 from tokensteer_kinematics.steering import SteeringSpec, steering_chunk
-from tokensteer_kinematics.synthetic import random_reachable_q
+from synthetic_kinematics import random_reachable_q
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from tokensteer_proto import codec, robot
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent, PolicySpec, RobotState, SteeringRelease, SteeringTokens
 from tokensteer_proto.settings import ZenohSettings
-from tokensteer_proto.testing import free_port, unique_namespace, wait_alive
+from tokensteer_proto.testing import LAG_S, free_port, unique_namespace, wait_alive, wait_until
 from tokensteer_kinematics.service import KinematicsService, KinematicsSettings
 from tokensteer_kinematics.steering import SteeringSpec, steering_chunk
 
@@ -63,7 +63,7 @@ class Peer:
                                       vector=np.array(DIRECTION_VECTORS[direction]), magnitude=magnitude, confidence=1.0)
         self.put(self.keys.intent_direction, msg)
 
-    def next_tokens(self, timeout: float = 3.0) -> SteeringTokens:
+    def next_tokens(self, timeout: float = LAG_S) -> SteeringTokens:
         return self.tokens.get(timeout=timeout)
 
     def drain(self) -> list[SteeringTokens]:
@@ -86,21 +86,11 @@ def peer(policy_spec):
     p.close()
 
 
-def wait_until(pred, timeout=3.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def test_intent_becomes_tokens_until_released(peer, policy_spec):
     with KinematicsService(peer.settings()) as svc:
         wait_alive(peer.session, peer.keys.alive("kinematics"), 10)
         assert wait_until(lambda: svc.spec is not None)
-        peer.state(gripper=1.0)
-        time.sleep(0.1)
+        peer.state(gripper=1.0)  # one session, one link: the state arrives before the intent after it
         peer.intent("left", 0.5)
         tokens = peer.next_tokens()
         spec = SteeringSpec.from_policy_spec(policy_spec)
@@ -110,24 +100,24 @@ def test_intent_becomes_tokens_until_released(peer, policy_spec):
         np.testing.assert_allclose(tokens.chunk, expected)
         decoded = spec.normalizer.unnormalize(spec.tokenizer.decode(tokens.ids))
         assert np.max(np.abs(decoded - expected)) < 0.05
-        for _ in range(4):  # keeps steering from fresh state while active
-            peer.state(gripper=1.0)
-            time.sleep(0.07)
-        assert len(peer.drain()) >= 2
+        more: list[SteeringTokens] = []
+        # keeps steering from fresh state while active (a fresh state at every look)
+        assert wait_until(lambda: peer.state(gripper=1.0) or more.extend(peer.drain()) or len(more) >= 2, interval_s=0.07)
         assert peer.releases.empty()
         peer.intent(None)
-        release = peer.releases.get(timeout=3.0)   # announced at once, so the policy stops injecting
+        release = peer.releases.get(timeout=LAG_S)   # announced at once, so the policy stops injecting
         assert (release.reason, release.episode_id) == ("released", "ep-7")
-        assert release.stamp >= max(t.stamp for t in [tokens, *peer.drain()])
-        time.sleep(0.2)
-        peer.drain()
-        peer.state()
-        time.sleep(0.3)
-        assert peer.drain() == []
+        assert release.stamp >= max(t.stamp for t in [tokens, *more, *peer.drain()])
         assert svc.counters.snapshot().get("released") == 1
+        # released: a new state makes no tokens. The barrier is a later intent the service must answer
+        # (one session, in order): once its tokens come, the state before it was handled.
+        peer.state()
         peer.intent(None)                          # a second release of nothing announces nothing
-        time.sleep(0.2)
-        assert peer.releases.empty()
+        peer.intent("right", 0.5)
+        after = peer.next_tokens()
+        assert after.direction == "right" and after.stamp > release.stamp
+        assert all(t.direction == "right" for t in peer.drain())
+        assert svc.counters.snapshot().get("released") == 1 and peer.releases.empty()
 
 
 def test_an_intent_that_goes_quiet_is_released(peer):
@@ -135,10 +125,9 @@ def test_an_intent_that_goes_quiet_is_released(peer):
         wait_alive(peer.session, peer.keys.alive("kinematics"), 10)
         assert wait_until(lambda: svc.spec is not None)
         peer.state()
-        time.sleep(0.1)
         peer.intent("forward", 0.5)
         peer.next_tokens()
-        assert peer.releases.get(timeout=3.0).reason == "expired"
+        assert peer.releases.get(timeout=LAG_S).reason == "expired"
 
 
 def test_bad_input_is_counted_and_the_service_lives(peer):
@@ -153,7 +142,6 @@ def test_bad_input_is_counted_and_the_service_lives(peer):
         peer.session.put(peer.keys.intent_direction, zero.replace(b"\x00\x00\x00\x00\x00\x00\xf0?", b"\x00" * 8))
         assert wait_until(lambda: svc.counters.snapshot().get("rejected", 0) >= 2)
         peer.state()
-        time.sleep(0.05)
         peer.intent("down")
         assert wait_until(lambda: any(t.direction == "down" for t in peer.drain()))  # "up" may come first
         assert svc.counters.snapshot().get("errors", 0) == 0
@@ -165,13 +153,13 @@ def test_stale_or_future_intents_never_steer(peer):
         wait_alive(peer.session, peer.keys.alive("kinematics"), 10)
         assert wait_until(lambda: svc.spec is not None)
         peer.state()
-        for stamp in (time.time() - 30.0, time.time() + 3600.0):
+        for n, stamp in enumerate((time.time() - 30.0, time.time() + 3600.0), 1):
             msg = DirectionIntent(stamp=stamp, seq=1, sender="replay", active=True, source="t", direction="down",
                                   vector=np.array(DIRECTION_VECTORS["down"]), magnitude=0.5, confidence=1.0)
             peer.put(peer.keys.intent_direction, msg)
-            time.sleep(0.2)
-        assert wait_until(lambda: svc.counters.snapshot().get("StaleError", 0) >= 2)
-        time.sleep(0.3)
+            # each refused before the next is sent (a latest-wins inbox would drop an unread one)
+            assert wait_until(lambda: svc.counters.snapshot().get("StaleError", 0) >= n)
+        # handled and refused: no tokens came of them (the refusal is counted after the attempt)
         assert not [t for t in peer.drain() if t.direction == "down"]
 
 

@@ -12,7 +12,7 @@ from tokensteer_kinematics.model import default_model
 from tokensteer_kinematics.steering import (
     Limits, SteeringSpec, damped_pinv, joint_velocity, resolve_direction, steering_chunk, steering_tokens,
 )
-from tokensteer_kinematics.synthetic import random_reachable_q
+from synthetic_kinematics import random_reachable_q
 
 HORIZON_S = 10 / robot.CONTROL_HZ
 
@@ -145,7 +145,7 @@ def byte_level_spec(policy_spec, tmp_path_factory):
     """The synthetic spec with a stand-in for the public FAST tokenizer (byte-level BPE, public
     layout, null shape in its config) fitted on its normalised chunks, as a policy would announce it."""
     pytest.importorskip("transformers")
-    from tokensteer_kinematics.synthetic import smooth_raw_chunks
+    from synthetic_kinematics import smooth_raw_chunks
     from tokensteer_proto.fast_standin import build_public_standin
     from tokensteer_proto.normalize import Normalizer
 

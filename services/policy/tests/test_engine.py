@@ -44,11 +44,11 @@ def test_the_shipped_tokenizer_runs_this_packages_own_processor():
     (what LeRobot's AutoProcessor executes), not an older one."""
     from importlib import resources
 
-    from tokensteer_policy.settings import EMBEDDED_DIR
+    from tokensteer_policy.policy_dir import PolicyDir
     from tokensteer_proto import fast_processor
 
     source = resources.files("tokensteer_proto").joinpath("fast_processor.py").read_bytes()
-    assert (EMBEDDED_DIR / "fast_tokenizer" / fast_processor.PROCESSOR_FILE).read_bytes() == source
+    assert (PolicyDir.embedded().fast_tokenizer / fast_processor.PROCESSOR_FILE).read_bytes() == source
 
 
 def test_execute_steps_beyond_the_horizon_are_refused(engine):

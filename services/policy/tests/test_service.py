@@ -51,17 +51,17 @@ def test_only_fresh_same_spec_same_episode_steering_is_used(engine, fast_tok):
         (tokens(fast_tok, ids=np.array([0, 10_000])), "bad_ids"),
     ]
     for msg, why in cases:
-        svc._steering = None
+        svc = PolicyService(settings(), engine)  # holding nothing
         svc.on_steering(msg)
         assert svc.usable_steering(obs)[1] == why
     # forged or replayed: from the future (would outrank every later message), or valid for a day
     for msg, counter in ((tokens(fast_tok, stamp=time.time() + 3600), "steering_refused_future"),
                          (tokens(fast_tok, ttl=86_400.0), "steering_refused_ttl")):
-        svc._steering = None
+        svc = PolicyService(settings(), engine)
         svc.on_steering(msg)
-        assert svc._steering is None and svc.counters.snapshot()[counter] == 1
+        assert svc.steering is None and svc.counters.snapshot()[counter] == 1
     # an older message never replaces a newer one
-    svc._steering = None
+    svc = PolicyService(settings(), engine)
     new, old = tokens(fast_tok, seq=2), tokens(fast_tok, seq=1, spec="spec-b", stamp=time.time() - 0.5)
     svc.on_steering(new)
     svc.on_steering(old)
@@ -71,7 +71,7 @@ def test_only_fresh_same_spec_same_episode_steering_is_used(engine, fast_tok):
     svc.on_control(SteeringControl.now("t", 2, enabled=True, window_start=1, window_width=3))
     chunk = svc.on_infer(obs)
     assert chunk.valid and chunk.steered and (chunk.window_start, chunk.window_width) == (1, 3)
-    assert len(svc._traces) == 1
+    assert len(svc.pending_traces()) == 1
 
 
 def test_a_release_withdraws_older_tokens_only(engine, fast_tok):
@@ -103,26 +103,27 @@ def test_spec_is_announced_at_start_and_on_change(engine, tiny_ckpt):
             assert first.spec_version == "spec-a" and first.image_size == engine.image_size is not None
             other = PolicyEngine(engine.model, engine.codec, normalization=engine.normalization, stats=engine.stats,
                                  tokenizer_files=engine.tokenizer_files, spec_version="spec-b")
-            svc._steering = tokens(fast.FastTokenizer.load(tiny_ckpt.fast_tokenizer))
+            svc.on_steering(tokens(fast.FastTokenizer.load(tiny_ckpt.fast_tokenizer)))
+            assert svc.steering is not None
             svc.swap_engine(other)
             spec = got.get(timeout=5)
             assert spec.spec_version == "spec-b" and spec.tokenizer_files == engine.tokenizer_files
             reply = next(iter(client.get(svc.keys.policy_spec, timeout=5)))
             assert codec.decode(reply.ok.payload.to_bytes(), PolicySpec).spec_version == "spec-b"
-            assert svc._steering is None
+            assert svc.steering is None
             sub.undeclare()
 
 
 def test_valid_chunks_are_clipped_to_the_action_box_like_the_droid_runtime(engine):
     svc = PolicyService(settings(), engine)
     overshoot = np.linspace(-1.3, 1.3, 80).reshape(10, 8)
-    assert np.array_equal(svc._clip(overshoot), np.clip(overshoot, -1.0, 1.0))
+    assert np.array_equal(svc.clip(overshoot), np.clip(overshoot, -1.0, 1.0))
     assert svc.counters.snapshot()["chunks_clipped"] == 1
     inside = np.full((10, 8), 0.5)
-    assert svc._clip(inside) is not None and np.array_equal(svc._clip(inside), inside)
+    assert svc.clip(inside) is not None and np.array_equal(svc.clip(inside), inside)
     assert svc.counters.snapshot()["chunks_clipped"] == 1
     unclipped = PolicyService(settings(action_clip=None), engine)
-    assert np.array_equal(unclipped._clip(overshoot), overshoot)
+    assert np.array_equal(unclipped.clip(overshoot), overshoot)
     chunk = svc.on_infer(make_obs(0, episode_id="ep"))
     assert not chunk.valid or np.all(np.abs(chunk.actions) <= 1.0)
 
@@ -137,7 +138,7 @@ def test_only_each_episodes_first_chunks_are_sampled(engine):
     ids = []
     for episode in ("a", "a", "a", "b"):
         svc.on_infer(make_obs(1, episode_id=episode))
-        ids.append(svc._traces[-1][1].fast_ids.tolist())
+        ids.append(svc.pending_traces()[-1].ids.tolist())
     assert ids[0] != greedy and ids[1] == ids[2] == greedy and ids[3] != greedy
 
 
@@ -150,15 +151,15 @@ def test_the_steering_rule_is_chosen_per_request_and_recorded_in_the_trace(engin
     svc.on_steering(tokens(fast_tok, ttl=60.0))
     obs = make_obs(0, episode_id="ep")
     chunk = svc.on_infer(obs)
-    r = svc._traces[-1][1]
+    r = svc.pending_traces()[-1]
     assert chunk.valid and chunk.steered and r.rule == SteeringRule(kind="soft", beta=2.0) and not r.forced.any()
     svc.on_control(SteeringControl.now("t", 1, window_width=4, rule=SteeringRule(kind="adaptive")))
     chunk = svc.on_infer(obs)
-    r = svc._traces[-1][1]
+    r = svc.pending_traces()[-1]
     assert chunk.valid and r.rule.kind == "adaptive" and r.window_width == 4 and r.forced[4:].sum() == 0
     svc.on_control(SteeringControl.now("t", 2, window_width=3))  # the default rule: the paper's fixed window
     svc.on_infer(obs)
-    r = svc._traces[-1][1]
+    r = svc.pending_traces()[-1]
     assert r.rule.kind == "fixed" and r.forced[:3].all()
-    trace = svc._trace(*svc._traces[-1])
+    trace = svc.pending_traces()[-1]
     assert trace.rule.kind == "fixed" and trace.forced[:3].all() and trace.window_width == 3

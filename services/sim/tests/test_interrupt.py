@@ -9,7 +9,7 @@ import pytest
 from tokensteer_proto import codec
 from tokensteer_proto.messages import DIRECTION_VECTORS, SteeringRelease, SteeringTokens
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings
-from tokensteer_proto.testing import unique_namespace
+from tokensteer_proto.testing import unique_namespace, wait_until
 
 from tokensteer_sim.interrupt import SteeringWatch
 from tokensteer_sim.service import SimService
@@ -63,25 +63,27 @@ def rig(request):
             client.close()
 
 
-def _wait_steps(policy: FakePolicy, n: int, timeout: float = 10.0) -> None:
-    end = time.monotonic() + timeout
-    while len(policy.observations) < n and time.monotonic() < end:
-        time.sleep(0.005)
+def _executed(client: Client, episode_id: str) -> int:
+    """Steps of `episode_id` the sim has reported executing an action (not holding)."""
+    return sum(1 for s in list(client.states) if s.episode_id == episode_id and not s.holding)
 
 
 def test_a_steering_change_asks_for_a_chunk_at_once(rig) -> None:
     sim, policy, client, interrupt = rig
     started = client.command(action="start", task="block_bowl", seed=0, max_steps=40)
+    ep = started.episode_id
     put = lambda msg: client.session.put(msg_key(sim, msg), codec.encode(msg))  # noqa: E731
-    _wait_steps(policy, 1)
-    time.sleep(0.15)                                   # a few actions into the first 8-action chunk
-    put(tokens("left", episode_id=started.episode_id, ttl=5.0))  # long-lived: a loaded machine never sees it lapse
-    time.sleep(0.15)
-    put(tokens("left", episode_id=started.episode_id, seq=2, ttl=5.0))  # the same command re-sent: no new chunk
+    wait_until(lambda: _executed(client, ep) >= 2)      # a few actions into the first 8-action chunk
+    put(tokens("left", episode_id=ep, ttl=5.0))  # long-lived: a loaded machine never sees it lapse
+    if interrupt:  # (without the interrupt the sim does not listen to steering at all)
+        wait_until(lambda: len(policy.observations) >= 2, message="the steering start asked for no chunk")
+    handled = sim.counters.snapshot().get("in", 0)
+    put(tokens("left", episode_id=ep, seq=2, ttl=5.0))  # the same command re-sent: no new chunk
     put(tokens("left", episode_id="another-episode", seq=3, magnitude=1.0, ttl=5.0))  # not ours: ignored
-    time.sleep(0.15)
+    if interrupt:  # both taken in (and, by the counters below, neither cut the chunk)
+        wait_until(lambda: sim.counters.snapshot().get("in", 0) >= handled + 2)
     put(release())
-    client.wait_for("timeout", timeout=20)
+    client.wait_for("timeout")
     steps = [o.step for o in policy.observations]
     counters = sim.counters.snapshot()
     if interrupt:

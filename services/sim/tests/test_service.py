@@ -12,6 +12,7 @@ from tokensteer_proto import codec
 from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent, RobotState, SimTime
 from tokensteer_proto.runtime import Service
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings
+from tokensteer_proto.testing import LAG_S, wait_until
 
 from tokensteer_sim.errors import RenderError
 from tokensteer_sim.service import SimService
@@ -43,14 +44,9 @@ class Client:
             return reply.err.payload.to_string()
         return "no reply"
 
-    def wait_for(self, kind: str, timeout: float = 20.0) -> EpisodeEvent:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for e in list(self.events):
-                if e.kind == kind:
-                    return e
-            time.sleep(0.01)
-        raise AssertionError(f"no {kind} event; got {[e.kind for e in self.events]}")
+    def wait_for(self, kind: str, timeout: float = LAG_S) -> EpisodeEvent:
+        return wait_until(lambda: next((e for e in list(self.events) if e.kind == kind), None), timeout,
+                          lambda: f"no {kind} event; got {[e.kind for e in self.events]}")
 
     def close(self) -> None:
         for s in self._subs:
@@ -58,15 +54,11 @@ class Client:
         self.session.close()
 
 
-def wait_until_seen(sim: SimService, service: str, timeout: float = 10.0) -> None:
-    """Block until the sim's own session sees `service`'s liveliness token (so queries can reach it)."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if any(r.ok is not None for r in sim.session.liveliness().get(sim.keys.alive(service, "*"), timeout=0.5)):
-            time.sleep(0.1)
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"{service} never came up")
+def wait_until_seen(sim: SimService, service: str, timeout: float = LAG_S) -> None:
+    """Block until the sim's own session sees `service`'s liveliness token (so queries can reach it:
+    a service declares its queryables before its token, on the same link)."""
+    wait_until(lambda: any(r.ok is not None for r in sim.session.liveliness().get(sim.keys.alive(service, "*"), timeout=0.5)),
+               timeout, f"{service} never came up")
 
 
 @pytest.fixture
@@ -162,7 +154,7 @@ def test_bad_commands_are_typed_errors_and_nothing_starts(rig) -> None:
 def test_stop_ends_the_episode(rig) -> None:
     sim, policy, client = rig
     client.command(action="start", task="scattered_blocks", seed=1, max_steps=100_000)
-    time.sleep(0.5)
+    wait_until(lambda: policy.observations, message="the episode never asked the policy")  # it runs
     ev = client.command(action="stop")
     assert ev.kind == "stopped" and sim.episode is None
 
@@ -246,9 +238,10 @@ def test_reset_puts_the_scene_back_without_running(rig) -> None:
     sim, policy, client = rig
     ev = client.command(action="reset", task="language_blocks", seed=3)
     assert ev.kind == "stopped" and ev.detail["reset"] and ev.instruction in sim.env.task.instructions
-    time.sleep(0.3)
-    assert sim.episode is None and not policy.observations
     assert client.command(action="reset").task == "language_blocks"  # same task when none is named
+    # the sim handles its commands and steps on one thread: by this second reply a running episode
+    # would have asked the policy for a chunk
+    assert sim.episode is None and not policy.observations and not sim.counters.snapshot().get("queries")
 
 
 class _Follower(Service):
@@ -283,10 +276,8 @@ def test_lockstep_waits_for_the_policy_and_syncs_followers_in_order(rig) -> None
         wait_until_seen(sim, "intent")
         wait_until_seen(sim, "kinematics")
         client.command(action="start", task="block_bowl", seed=0, max_steps=10)
-        end = client.wait_for("timeout", timeout=30)
-        deadline = time.monotonic() + 10.0  # the last step's syncs follow its end event
-        while len(calls) < 22 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        end = client.wait_for("timeout")
+        wait_until(lambda: len(calls) >= 22, message=lambda: f"{len(calls)} clock syncs")  # the last step's follow its end event
     assert end.detail["holds"] == 0 and not [e for e in client.events if e.kind == "hold"]
     assert [o.step for o in policy.observations] == [0, 8]
     base = calls[0][1]

@@ -9,7 +9,7 @@ import zenoh
 from tokensteer_proto import codec
 from tokensteer_proto.messages import CameraFrames, SceneState
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings
-from tokensteer_proto.testing import unique_namespace
+from tokensteer_proto.testing import unique_namespace, wait_until
 
 from tokensteer_sim.env import SimEnv
 from tokensteer_sim.service import SimService
@@ -56,14 +56,17 @@ def test_the_sim_publishes_scene_and_cameras_for_viewers() -> None:
             wait_until_seen(sim, "policy")
             started = client.command(action="start", task="block_bowl", seed=0, max_steps=15)
             client.wait_for("timeout")
-            time.sleep(0.2)
+            wait_until(lambda: any(m.step == 15 for m in got["scene"]))  # the end's scene follows the end event
             for s in subs:
                 s.undeclare()
             client.close()
     ours = [m for m in got["scene"] if m.episode_id == started.episode_id]
     frames = [m for m in got["cameras"] if m.episode_id == started.episode_id]
-    # one at the start, ~10 Hz over the 1 s episode, one at the end: a modest rate, not every step
-    assert 4 <= len(ours) <= 14 and 4 <= len(frames) <= 14, (len(ours), len(frames))
+    # one at the start, ~10 Hz over the episode (1 s of steps; longer on a loaded box), one at the end:
+    # a modest rate on the wall clock, not every step
+    for stream in (ours, frames):
+        lasted = stream[-1].stamp - stream[0].stamp
+        assert 4 <= len(stream) <= 10.0 * lasted + 3, (len(stream), lasted)
     assert ours[0].step == 0 and ours[-1].step == 15
     assert frames[0].exterior_image.shape == (48, 48, 3) and frames[0].wrist_image.shape == (48, 48, 3)
     assert frames[0].exterior_image.std() > 5            # a rendered picture, not a blank

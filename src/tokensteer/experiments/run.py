@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime
-import hashlib
 import subprocess
 import time
 from pathlib import Path
@@ -13,7 +12,7 @@ from tokensteer_proto.messages import PolicySpec
 
 from . import entropy, language, steering, user_study  # noqa: F401  (register the experiments)
 from .base import Params, experiment_names, make_experiment, table
-from .runner import Deployment, DeploymentOptions, TrialRunner
+from .runner import DeploymentOptions, TrialRunner
 from .store import RecordStore
 
 REPO = Path(__file__).resolve().parents[3]
@@ -38,19 +37,7 @@ def git_version() -> str:
 
 def checkpoint_fingerprint(options: DeploymentOptions) -> str | None:
     """sha256 (first 16 hex digits) of the weights the deployment was started with; None when joined."""
-    if options.connect:
-        return None
-    if options.policy is None:
-        from tokensteer_policy.settings import EMBEDDED_DIR
-
-        weights = EMBEDDED_DIR / "checkpoint" / "model.safetensors"
-    else:
-        weights = Path(options.policy) / "checkpoint" / "model.safetensors"
-    h = hashlib.sha256()
-    with weights.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
+    return None if options.connect else options.policy_dir().weights_sha256()[:16]
 
 
 def policy_identity(options: DeploymentOptions, spec: PolicySpec) -> dict[str, Any]:
@@ -67,11 +54,11 @@ def run_experiments(name: str, params: Params, options: DeploymentOptions, out: 
     plans = [(e, e.trials()) for e in experiments]
     started = time.perf_counter()
     sections, summary = [], {"experiments": {}}
-    with Deployment(options, report) as dep:
+    with options.deployment(report) as dep:
         spec = dep.policy_spec()
         policy = policy_identity(options, spec)
         deployment = options.describe()["deployment"]
-        runner = TrialRunner(dep.session, dep.keys)
+        runner = TrialRunner(dep)
         try:
             for exp, trials in plans:
                 where = out if len(plans) == 1 else out / exp.name

@@ -9,28 +9,22 @@ end event — its success detector, picked block, stage, path metrics — is the
 
 from __future__ import annotations
 
-import json
-import queue
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-import zenoh
 
-from tokensteer_proto import codec, robot
-from tokensteer_proto.errors import DecodeError
-from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import (DecodeTrace, EpisodeCommand, EpisodeEvent, PolicySpec, RobotState, ServiceHealth,
-                                       SteeringControl)
-from tokensteer_proto.settings import ZenohSettings
+from tokensteer_policy.policy_dir import PolicyDir
+from tokensteer_proto import robot
+from tokensteer_proto.messages import DecodeTrace, EpisodeEvent
 
-from ..definitions import ServiceDefinition, load_definitions
-from ..launcher import Launcher, client_settings
+from ..client import (Deployment, DeploymentError, DeploymentSettings, IntentSetup, PolicySetup, Sampling, SimSetup,
+                      episode_deadline_s)
+from ..client.environment import policy_environment
 from .trials import Trial
 
-END_KINDS = ("success", "timeout", "stopped", "error")
 ORACLE_OPTIONS = {"burst_s": 0.5, "reaction_s": 0.4, "error_rate": 0.05, "expected_speed": 0.5, "tolerance_m": 0.03}
 """The simulated user (paper appendix: short bursts at 0.5 m/s a key press), seeded per episode."""
 
@@ -39,221 +33,81 @@ class TrialError(RuntimeError):
     """A trial got no answer from the deployment (no start, or no end in time)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class DeploymentOptions:
     """How to get the services: start them here (default) or join a running deployment."""
 
     policy: Path | None = None
-    """A trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/); None: the shipped embedded one."""
+    """A trained policy directory (`PolicyDir`); None: the shipped embedded one."""
     execute: int | None = None
     """Actions of each chunk the sim runs before the next query; None: what the policy's spec says."""
     real_time: bool = False
     """Step the sim at 15 Hz wall clock (still lockstep on sim time) instead of as fast as possible."""
-    sampling: dict[str, str] = field(default_factory=dict)
-    """Policy sampling settings (`TOKENSTEER_SAMPLING`, `_SAMPLE_FIRST`, ...), e.g. for multi-modal autonomy."""
+    sampling: Sampling | None = None
+    """How the policy samples free tokens (e.g. the first two of the first chunk, for multi-modal autonomy)."""
     connect: list[str] | None = None
     """Join this router instead of starting services (with `namespace`)."""
     namespace: str | None = None
 
-    def policy_environment(self) -> dict[str, str]:
-        env: dict[str, str] = {}
-        if self.policy is None:
-            env["TOKENSTEER_BACKEND"] = "embedded"
-        else:
-            root = Path(self.policy).resolve()
-            env.update({"TOKENSTEER_BACKEND": "checkpoint", "TOKENSTEER_CHECKPOINT": str(root / "checkpoint"),
-                        "TOKENSTEER_TEXT_TOKENIZER": str(root / "text_tokenizer"),
-                        "TOKENSTEER_FAST_TOKENIZER": str(root / "fast_tokenizer")})
-        execute = self.execute
-        if execute is None and self.policy is not None and (Path(self.policy) / "checkpoint" / "tokensteer_arch.json").is_file():
-            from tokensteer_policy.settings import EMBEDDED_EXECUTE_STEPS
+    def policy_dir(self) -> PolicyDir:
+        """The policy directory the deployment serves (when started here)."""
+        return PolicyDir(self.policy) if self.policy is not None else PolicyDir.embedded()
 
-            execute = EMBEDDED_EXECUTE_STEPS  # built by this project like the embedded one: run it as that is run
-        if execute is not None:
-            env["TOKENSTEER_EXECUTE_STEPS"] = str(execute)
-        env.update({f"TOKENSTEER_{k.upper()}": str(v) for k, v in self.sampling.items()})
-        return env
+    def settings(self) -> DeploymentSettings:
+        """The compose services, set up for experiments: the scripted plugin plays each episode's
+        user, every service on the sim's clock, the sim in lockstep."""
+        plugin = {"scripted": {"on_episode": True, "mode": "script", **ORACLE_OPTIONS}}
+        return DeploymentSettings(
+            intent=IntentSetup(plugins=("scripted",), plugin_options=plugin),
+            policy=PolicySetup(policy=None if self.policy is None else PolicyDir(self.policy), execute_steps=self.execute,
+                               sampling=self.sampling),
+            sim=SimSetup(real_time=self.real_time, record=False, view_hz=0,
+                         interrupt_on_steering=False),  # the paper's chunk boundary
+            sim_time=True, prefix="exp", connect=tuple(self.connect) if self.connect else None, namespace=self.namespace)
+
+    def deployment(self, report: Callable[[str], None] = print) -> Deployment:
+        """The experiments' deployment (`with` starts or joins it, and stops what it started)."""
+        return Deployment(self.settings(), report=report, sender="experiment")
 
     def describe(self) -> dict[str, Any]:
         if self.connect:
             return {"deployment": f"joined {','.join(self.connect)} namespace {self.namespace} (its own settings)"}
         return {"deployment": "started for the run: every service a process, sim time, lockstep, "
                               + ("15 Hz wall clock" if self.real_time else "as fast as possible"),
-                "policy_environment": self.policy_environment()}
-
-
-def experiment_definitions(options: DeploymentOptions) -> list[ServiceDefinition]:
-    """The compose services, set up for experiments: the scripted plugin plays each episode's user."""
-    plugin = {"scripted": {"on_episode": True, "mode": "script", **ORACLE_OPTIONS}}
-    overrides = {
-        "intent": {"TOKENSTEER_INTENT_PLUGINS": "scripted", "TOKENSTEER_PLUGIN_OPTIONS": json.dumps(plugin)},
-        "policy": options.policy_environment(),
-        "sim": {"TOKENSTEER_REAL_TIME": str(options.real_time).lower(), "TOKENSTEER_RECORD": "false",
-                "TOKENSTEER_VIEW_HZ": "0", "TOKENSTEER_INTERRUPT_ON_STEERING": "false"},  # the paper's chunk boundary
-    }
-    return [replace(d, environment={**d.environment, **overrides.get(d.name, {})}) for d in load_definitions()]
-
-
-class Deployment:
-    """A Zenoh session on a deployment: started here (and stopped after), or joined."""
-
-    def __init__(self, options: DeploymentOptions, report: Callable[[str], None] = print) -> None:
-        self.options = options
-        self.report = report
-        self.launcher: Launcher | None = None
-        self.session: zenoh.Session | None = None
-        self.keys = Keys(options.namespace or f"exp-{int(time.time())}")
-
-    def __enter__(self) -> "Deployment":
-        o = self.options
-        if o.connect and not o.namespace:
-            raise ValueError("--connect needs --namespace")
-        try:
-            if o.connect:
-                endpoints = list(o.connect)
-            else:
-                # a loaded machine can take minutes to import torch and LeRobot for the policy
-                self.launcher = Launcher(experiment_definitions(o), namespace=self.keys.namespace,
-                                         startup_timeout_s=600, report=self.report, sim_time=True)
-                self.launcher.start()
-                endpoints = self.launcher.router_endpoints
-            self.session = zenoh.open((client_settings(endpoints) if o.connect is None else
-                                       ZenohSettings(mode="client", connect=endpoints)).to_config())
-            self.wait_ready()
-        except BaseException:
-            self.__exit__()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.session is not None:
-            self.session.close()
-            self.session = None
-        if self.launcher is not None:
-            self.launcher.stop()
-            self.launcher = None
-
-    def wait_ready(self, services: tuple[str, ...] = ("sim", "policy", "kinematics", "intent"), timeout_s: float = 60.0) -> None:
-        """Until every service's heartbeat says `ok` (kinematics: it has the policy's spec), so the
-        first trial runs like the others. Raises TrialError naming the ones that are not."""
-        assert self.session is not None
-        states: dict[str, str] = {}
-        sub = self.session.declare_subscriber(self.keys.health(), lambda s: _note_health(states, s.payload.to_bytes()))
-        try:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                if all(states.get(n) == "ok" for n in services):
-                    return
-                time.sleep(0.1)
-        finally:
-            sub.undeclare()
-        raise TrialError(f"services not ready after {timeout_s:.0f} s: "
-                         + ", ".join(f"{n}={states.get(n, 'silent')}" for n in services if states.get(n) != "ok"))
-
-    def policy_spec(self, timeout_s: float = 30.0) -> PolicySpec:
-        assert self.session is not None
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for reply in self.session.get(self.keys.policy_spec, timeout=5.0):
-                if reply.ok is not None:
-                    return codec.decode(reply.ok.payload.to_bytes(), PolicySpec)
-            time.sleep(0.5)
-        raise TrialError(f"no policy answers {self.keys.policy_spec}")
-
-
-def _note_health(states: dict[str, str], payload: bytes) -> None:
-    try:
-        health = codec.decode(payload, ServiceHealth)
-    except DecodeError:
-        return
-    states[health.service] = health.state
+                "policy_environment": policy_environment(self.settings().policy)}
 
 
 class TrialRunner:
-    """Runs trials one after another on a deployment's session."""
+    """Runs trials one after another on a deployment."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, sender: str = "experiment") -> None:
-        self.session = session
-        self.keys = keys
-        self.sender = sender
-        self._seq = 0
-        self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self._subs = [session.declare_subscriber(k, lambda s: self._inbox.put((str(s.key_expr), s.payload.to_bytes())))
-                      for k in (keys.robot_state, keys.policy_trace, keys.sim_events)]
-        self._models = {keys.robot_state: RobotState, keys.policy_trace: DecodeTrace, keys.sim_events: EpisodeEvent}
+    def __init__(self, deployment: Deployment) -> None:
+        self.deployment = deployment
+        self._stream = deployment.stream()
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-
-    def _next(self) -> int:
-        self._seq += 1
-        return self._seq
+        self._stream.close()
 
     def run(self, trial: Trial, timeout_s: float | None = None) -> dict[str, Any]:
         """One episode; returns its record. Raises TrialError when the deployment does not answer."""
+        dep = self.deployment
         wall0 = time.perf_counter()
-        control = SteeringControl(stamp=time.time(), seq=self._next(), sender=self.sender, **trial.control)
-        self.session.put(self.keys.policy_control, codec.encode(control))
-        command = EpisodeCommand(stamp=time.time(), seq=self._next(), sender=self.sender, action="start", task=trial.task,
-                                 seed=trial.seed, instruction=trial.instruction, max_steps=trial.max_steps,
-                                 detail=trial.user)
-        self._drain()
-        replies = list(self.session.get(self.keys.sim_episode, payload=codec.encode(command), timeout=60.0))
-        if not replies or replies[0].ok is None:
-            why = replies[0].err.payload.to_string() if replies else "no reply"
-            raise TrialError(f"the sim did not start {trial.key}: {why}")
-        started = codec.decode(replies[0].ok.payload.to_bytes(), EpisodeEvent)
-        episode = started.episode_id
-        states: dict[int, np.ndarray] = {}
-        traces: list[DecodeTrace] = []
-        end: EpisodeEvent | None = None
-        limit = timeout_s if timeout_s is not None else 120.0 + trial.max_steps * 1.0
-        deadline = time.monotonic() + limit
-        settle_until = None
-        while time.monotonic() < deadline:
-            if settle_until is not None and time.monotonic() > settle_until:
-                break
+        dep.set_control(**trial.control)
+        self._stream.drain()
+        try:
+            started = dep.start_episode(trial.task, trial.seed, instruction=trial.instruction, max_steps=trial.max_steps,
+                                        detail=trial.user)
+        except DeploymentError as exc:
+            raise TrialError(f"the sim did not start {trial.key}: {exc}") from exc
+        limit = timeout_s if timeout_s is not None else episode_deadline_s(trial.max_steps)
+        episode = dep.watch(self._stream, started, max_steps=trial.max_steps, deadline_s=limit)
+        if episode.end is None:
             try:
-                key, payload = self._inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            try:
-                msg = codec.decode(payload, self._models[key])
-            except (DecodeError, KeyError):
-                continue
-            if getattr(msg, "episode_id", None) != episode:
-                continue
-            if isinstance(msg, RobotState):
-                states[msg.step] = msg.ee_position
-            elif isinstance(msg, DecodeTrace):
-                traces.append(msg)
-                if end is not None and len(traces) >= _decodes(end):
-                    settle_until = time.monotonic() + 0.05
-            elif msg.kind in END_KINDS and end is None:
-                end = msg
-                # the policy publishes a decode's trace on its next tick (<= 0.1 s): wait for the last ones
-                settle_until = time.monotonic() + (0.05 if len(traces) >= _decodes(end) else 1.5)
-        if end is None:
-            self._stop()
-            raise TrialError(f"{trial.key}: no end of episode {episode} within {limit:.0f} s")
-        return record(trial, started, end, states, traces, time.perf_counter() - wall0)
-
-    def _stop(self) -> None:
-        cmd = EpisodeCommand(stamp=time.time(), seq=self._next(), sender=self.sender, action="stop")
-        list(self.session.get(self.keys.sim_episode, payload=codec.encode(cmd), timeout=10.0))
-
-    def _drain(self) -> None:
-        while True:
-            try:
-                self._inbox.get_nowait()
-            except queue.Empty:
-                return
-
-
-def _decodes(end: EpisodeEvent) -> int:
-    """Decodes the episode had: valid chunks plus the invalid ones the arm held for."""
-    return int(end.detail.get("chunks", 0) or 0)
+                stopped = f"stopped: {dep.stop_episode(timeout_s=10.0).kind}"
+            except DeploymentError as exc:
+                stopped = f"and the stop failed too: {exc}"
+            raise TrialError(f"{trial.key}: no end of episode {started.episode_id} within {limit:.0f} s ({stopped})")
+        states = {s.step: s.ee_position for s in episode.states}
+        return record(trial, started, episode.end, states, episode.traces, time.perf_counter() - wall0)
 
 
 def record(trial: Trial, started: EpisodeEvent, end: EpisodeEvent, states: dict[int, np.ndarray],

@@ -7,3 +7,7 @@
 (the same backend, steering decoder and codec a real checkpoint uses), `diagnose` predicts
 steerability. The root package may import both the sim and the policy packages.
 """
+
+# First, before any module of this package can import mujoco (collect, eval, diagnose and their
+# worker processes render): importing tokensteer_sim chooses MuJoCo's GL backend (tokensteer_sim/gl.py).
+import tokensteer_sim  # noqa: F401, E402

@@ -115,8 +115,12 @@ class CollectConfig:
             raise ValueError("push_prob, swing_prob, miss_prob, miss_carry_prob and steer_prob must be within [0, 1]")
         if self.steer_prob > 0 and self.steer_policy is None:
             raise ValueError("steer_prob > 0 needs steer_policy (a trained policy directory)")
-        if self.steer_policy is not None and not (Path(self.steer_policy) / "checkpoint").is_dir():
-            raise FileNotFoundError(f"steer_policy {self.steer_policy} has no checkpoint/ (want what `train` writes as best/)")
+        if self.steer_policy is not None:
+            from tokensteer_policy.policy_dir import PolicyDir
+
+            if not PolicyDir(self.steer_policy).checkpoint.is_dir():
+                raise FileNotFoundError(f"steer_policy {self.steer_policy} has no {PolicyDir(self.steer_policy).checkpoint.name}/ "
+                                        "(want a policy directory, as `train` writes best/)")
         if not 0 <= self.miss_offset[0] <= self.miss_offset[1]:
             raise ValueError("miss_offset must be (low, high) with 0 <= low <= high")
         for lo, hi in (self.push_speed, self.push_s, self.push_descent, self.swing_speed, self.steer_free_s):
@@ -413,10 +417,9 @@ def dataset_roots(root: str | Path) -> list[Path]:
 def _shaping_config(cfg: CollectConfig) -> dict:
     shaping = {k: v for k, v in json.loads(json.dumps(asdict(cfg), default=str)).items() if k not in _RESUMABLE}
     if cfg.steer_policy is not None:  # the lead-in policy's weights shape the data, not only its path
-        import hashlib
+        from tokensteer_policy.policy_dir import PolicyDir
 
-        weights = Path(cfg.steer_policy) / "checkpoint" / "model.safetensors"
-        shaping["steer_policy_weights_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()
+        shaping["steer_policy_weights_sha256"] = PolicyDir(cfg.steer_policy).weights_sha256()
     return shaping
 
 

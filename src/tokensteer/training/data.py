@@ -144,13 +144,8 @@ def _intersect(a: tuple[str, ...] | None, b: tuple[str, ...] | None) -> tuple[st
     return tuple(t for t in a if t in b)
 
 
-def quantile_stats(x: np.ndarray) -> dict[str, list[float]]:
-    """q01/q99 (plus mean/std/min/max for reference) per dimension."""
-    return {
-        "q01": np.quantile(x, 0.01, axis=0).tolist(),
-        "q99": np.quantile(x, 0.99, axis=0).tolist(),
-        "mean": x.mean(axis=0).tolist(),
-        "std": x.std(axis=0).tolist(),
-        "min": x.min(axis=0).tolist(),
-        "max": x.max(axis=0).tolist(),
-    }
+def quantile_stats(x: np.ndarray, gripper: int | None = None) -> dict[str, list[float]]:
+    """`tokensteer_proto.normalize.quantile_stats` as JSON lists (what stats.json holds)."""
+    from tokensteer_proto.normalize import quantile_stats as stats
+
+    return {k: v.tolist() for k, v in stats(x, gripper=gripper).items()}

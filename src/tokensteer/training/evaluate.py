@@ -28,7 +28,7 @@ class EvalConfig:
     """What to evaluate."""
 
     checkpoint: Path
-    """A directory with checkpoint/, text_tokenizer/, fast_tokenizer/ (what `train` writes as best/)."""
+    """A policy directory (`PolicyDir`: what `train` writes as best/)."""
     seeds: int = 40
     """Held-out seeds 0..seeds-1 per (task, instruction) for autonomous runs."""
     steer_seeds: int = 20
@@ -72,6 +72,13 @@ class EvalConfig:
 
         SteeringRule.parse(self.rule)  # a malformed rule fails here, not in the first steered episode
 
+    @property
+    def policy(self):
+        """The policy directory evaluated (`PolicyDir`)."""
+        from tokensteer_policy.policy_dir import PolicyDir
+
+        return PolicyDir(self.checkpoint)
+
 
 @dataclass
 class Runner:
@@ -90,11 +97,10 @@ class Runner:
         from tokensteer_proto.messages import SteeringRule
 
         torch.set_num_threads(1)
-        root = Path(self.cfg.checkpoint)
         # every field that shapes decoding is given, so TOKENSTEER_* variables meant for a policy
         # service do not change an evaluation
-        settings = PolicySettings(backend="checkpoint", checkpoint=root / "checkpoint", text_tokenizer=root / "text_tokenizer",
-                                  fast_tokenizer=root / "fast_tokenizer", stats_file=None, device="cpu", dtype="float32",
+        settings = PolicySettings(backend="checkpoint", policy_dir=self.cfg.policy.root, checkpoint=None, text_tokenizer=None,
+                                  fast_tokenizer=None, stats_file=None, device="cpu", dtype="float32",
                                   layout="training", cameras=None, state_clip=None, constrained=self.cfg.grammar,
                                   sampling="greedy", max_len=120, execute_steps=self.cfg.execute, spec_version=None)
         self.engine = PolicyEngine.from_settings(settings)
@@ -168,27 +174,23 @@ class Runner:
         if prelude is not None:
             frame = prelude(env)
         reached = False
-        decode_ms, n_tokens, invalid, clipped, steered_tokens, chunks = [], [], Counter(), 0, 0, 0
-        steered_chunks = 0
+        tally = Tally()
         t0 = time.perf_counter()
         step = 0
         success = False
         max_steps = cfg.max_steps or env.task.max_steps
         while step < max_steps:
-            inference = self.infer(env, frame, step, steer, chunks, sampling)
+            steered = self.steering(steer, step)
+            inference = self.infer(env, frame, step, steer, tally.chunks, sampling)
             r, dec = inference.result, inference.chunk
-            chunks += 1
-            steered_chunks += self.steering(steer, step)
-            decode_ms.append(r.total_ms)
-            n_tokens.append(len(r.action_fast_ids))
-            steered_tokens += int(r.forced.sum())
+            tally.decoded(r, steered)
             if not dec.valid:
-                invalid[dec.reason] += 1
+                tally.invalid[dec.reason] += 1
                 frame = env.step(None)
                 step += 1
                 continue
             for a in dec.actions[: cfg.execute]:
-                clipped += int(np.any(np.abs(a) > 1.0))
+                tally.clipped += int(np.any(np.abs(a) > 1.0))
                 frame = env.step(np.clip(a, -1.0, 1.0))
                 step += 1
                 reached = reached or _near(env, targets)
@@ -200,23 +202,56 @@ class Runner:
         wall = time.perf_counter() - t0
         info = env.info()
         picked = info.get("picked")
-        holding = picked is not None and env.physics.grasped(env.task.geoms[picked])
-        if success:
-            mode = "success"
-        elif not targets:
-            mode = "incomplete"  # a staged task (drawer, sponge_swap): its progress says how far it got
-        elif picked is None:
-            lifted = any(env.physics.data.body(n).xpos[2] > rest_z[n] + 0.02 for n in targets)
-            mode = "failed_grasp" if (reached or lifted) else "never_reached"
-        else:
-            mode = "timeout" if holding else "dropped"
-        if mode != "success" and sum(invalid.values()) > chunks // 2:
-            mode = "invalid_chunk"
+        mode = failure_mode(env, success, reached, targets, rest_z, tally)
         return {"task": task, "seed": seed, "instruction": env.instruction, "steer": steer, "success": success,
                 "mode": mode, "progress": env.progress(), "steps": step, "picked": picked, "picked_direction": _direction_of(env, picked),
-                "target": info.get("target"), "pick_path_efficiency": info.get("pick_path_efficiency"), "chunks": chunks, "invalid": dict(invalid), "clipped_actions": clipped,
-                "decode_ms": decode_ms, "tokens": n_tokens, "steered_tokens": steered_tokens, "steered_chunks": steered_chunks,
+                "target": info.get("target"), "pick_path_efficiency": info.get("pick_path_efficiency"), "chunks": tally.chunks,
+                "invalid": dict(tally.invalid), "clipped_actions": tally.clipped, "decode_ms": tally.decode_ms,
+                "tokens": tally.tokens, "steered_tokens": tally.steered_tokens, "steered_chunks": tally.steered_chunks,
                 "overshoot": _overshoot(env, steer, start_xy), "wall_s": wall}
+
+
+@dataclass
+class Tally:
+    """What an episode's loop counts."""
+
+    chunks: int = 0
+    steered_chunks: int = 0
+    """Decodes made while steering (the first `steer_s` seconds of a steered episode)."""
+    steered_tokens: int = 0
+    """Tokens forced into the decodes."""
+    decode_ms: list[float] = field(default_factory=list)
+    tokens: list[int] = field(default_factory=list)
+    """Action tokens of each decode."""
+    invalid: Counter = field(default_factory=Counter)
+    """Invalid chunks by reason (the arm held a step for each)."""
+    clipped: int = 0
+    """Executed actions that were clipped to [-1, 1]."""
+
+    def decoded(self, result, steered: bool) -> None:
+        """Count one decode."""
+        self.chunks += 1
+        self.steered_chunks += steered
+        self.decode_ms.append(result.total_ms)
+        self.tokens.append(len(result.action_fast_ids))
+        self.steered_tokens += int(result.forced.sum())
+
+
+def failure_mode(env, success: bool, reached: bool, targets: list[str], rest_z: dict[str, float], tally: Tally) -> str:
+    """How an episode ended: `success`; for a staged task `incomplete`; for a block task
+    `never_reached`, `failed_grasp` (reached or lifted, never picked), `dropped` (picked, let go) or
+    `timeout` (still holding it); `invalid_chunk` over any failure when most decodes were invalid."""
+    if success:
+        return "success"
+    picked = env.info().get("picked")
+    if not targets:
+        mode = "incomplete"  # a staged task (drawer, sponge_swap): its progress says how far it got
+    elif picked is None:
+        lifted = any(env.physics.data.body(n).xpos[2] > rest_z[n] + 0.02 for n in targets)
+        mode = "failed_grasp" if (reached or lifted) else "never_reached"
+    else:
+        mode = "timeout" if env.physics.grasped(env.task.geoms[picked]) else "dropped"
+    return "invalid_chunk" if sum(tally.invalid.values()) > tally.chunks // 2 else mode
 
 
 def _targets(env) -> list[str]:

@@ -13,10 +13,8 @@ import filecmp
 import shutil
 from pathlib import Path
 
-WEIGHTS = Path("checkpoint") / "model.safetensors"
-SHARED = (Path("checkpoint") / "tokensteer_arch.json", Path("checkpoint") / "stats.json", Path("fast_tokenizer"), Path("text_tokenizer"))
-"""What every ingredient must have identical (relative to a policy directory). Not `config.json`:
-it names its training run's tokenizer directories, which the loader overrides."""
+from tokensteer_policy.policy_dir import PolicyDir
+
 
 
 class SoupError(ValueError):
@@ -41,13 +39,14 @@ def average(dirs: list[Path], out: Path) -> Path:
         raise SoupError("average needs at least two policy directories")
     if out.exists():
         raise SoupError(f"{out} exists; choose a new directory")
-    for d in dirs:
-        if not (d / WEIGHTS).is_file():
-            raise SoupError(f"{d} has no {WEIGHTS}")
-        for part in SHARED:
-            if not _same(dirs[0] / part, d / part):
-                raise SoupError(f"{d / part} differs from {dirs[0] / part}: only weights may differ")
-    tensors = [load_file(d / WEIGHTS) for d in dirs]
+    first = PolicyDir(dirs[0])
+    for d in map(PolicyDir, dirs):
+        if not d.weights.is_file():
+            raise SoupError(f"{d.root} has no {d.weights.relative_to(d.root)}")
+        for mine, theirs in zip(d.shared_parts(), first.shared_parts()):  # everything but the weights
+            if not _same(theirs, mine):
+                raise SoupError(f"{mine} differs from {theirs}: only weights may differ")
+    tensors = [load_file(PolicyDir(d).weights) for d in dirs]
     if any(t.keys() != tensors[0].keys() for t in tensors):
         raise SoupError("the checkpoints hold different tensors")
     mean = {}
@@ -56,5 +55,5 @@ def average(dirs: list[Path], out: Path) -> Path:
             raise SoupError(f"tensor {name} has different shapes")
         mean[name] = (sum(t[name].double() for t in tensors) / len(tensors)).to(first.dtype) if first.is_floating_point() else first
     shutil.copytree(dirs[0], out)
-    save_file(mean, out / WEIGHTS, metadata={"format": "pt"})
+    save_file(mean, PolicyDir(out).weights, metadata={"format": "pt"})
     return out

@@ -8,8 +8,9 @@ prompt `[BOS] Task: ..., State: ...;\\n` (bidirectional) and the causal block
 `[BOS, Action, :, FAST..., |, EOS]`.
 
 The run directory holds `last.pt` (model + optimiser + RNG + history: resumable), the loss curve
-`loss.png`, `history.json`, and `best/` - the best-validation checkpoint in the layout the policy
-service loads (`checkpoint/` = save_pretrained + arch + stats.json, `text_tokenizer/`, `fast_tokenizer/`).
+`loss.png`, `history.json`, the run's tokenizers and statistics (named as in a policy directory),
+and `best/` - the best-validation checkpoint as a policy directory (`PolicyDir`), the layout the
+policy service loads.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tokensteer_policy.policy_dir import PolicyDir
 from tokensteer_proto.robot import ACTION_DIM
 
 HORIZON = 10
@@ -69,7 +71,7 @@ class TrainConfig:
     """Random image translation (pixels) for augmentation; 0 turns it off."""
     threads: int = 1
     init_from: Path | None = None
-    """Warm start: a trained policy directory (checkpoint/, text_tokenizer/, fast_tokenizer/) whose
+    """Warm start: a trained policy directory (`PolicyDir`) whose
     weights, tokenizers and statistics are reused (new data is tokenised with the same FAST vocabulary).
     Its images may have another size and `patch_size` another value: the patch kernel and position
     embedding are resampled (`transplant.py`); every other shape must match."""
@@ -116,16 +118,24 @@ class History:
 
 def build_policy_files(cfg: TrainConfig, out: Path, norm_chunks: np.ndarray, stats: dict, image_size: int):
     """Fit FAST, write tokenizers, build the tiny policy; returns (policy, arch, fast tokenizer)."""
-    from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, TEXT_TOKENIZER_DIR, build_text_tokenizer, build_tiny_policy
+    from tokensteer_policy.tiny import build_text_tokenizer
     from tokensteer_proto.fast import FastTokenizer
 
+    files = PolicyDir(out)
     fast = FastTokenizer.fit(norm_chunks, scale=cfg.fast_scale, vocab_size=cfg.fast_vocab)
-    fast_dir = fast.save(out / FAST_TOKENIZER_DIR)
+    fast_dir = fast.save(files.fast_tokenizer)
     arch = cfg.arch(image_size)
-    text_dir = build_text_tokenizer(out / TEXT_TOKENIZER_DIR, arch.vocab_size, fast.vocab_size)
+    text_dir = build_text_tokenizer(files.text_tokenizer, arch.vocab_size, fast.vocab_size)
     policy = _policy(arch, text_dir, fast_dir, cfg.seed)
-    (out / "stats.json").write_text(json.dumps(stats, indent=2))
+    files.write_stats(stats, _run_stats(out))
     return policy, arch, fast
+
+
+def _run_stats(out: Path) -> Path:
+    """The run directory's statistics (beside its tokenizers; `best/` gets a copy in its checkpoint)."""
+    from tokensteer_policy.policy_dir import STATS_FILE
+
+    return out / STATS_FILE
 
 
 def _policy(arch, text_dir: Path, fast_dir: Path, seed: int):
@@ -217,18 +227,16 @@ def loss_of(policy, batch) -> "torch.Tensor":
 
 
 def save_checkpoint(policy, arch, src: Path, dest: Path) -> Path:
-    """Write the loadable layout: dest/checkpoint (+arch, stats), dest/text_tokenizer, dest/fast_tokenizer."""
-    from tokensteer_policy.tiny import ARCH_FILE, FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR
-
-    tmp = dest.with_name(dest.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    policy.save_pretrained(tmp / "checkpoint")
-    (tmp / "checkpoint" / ARCH_FILE).write_text(json.dumps(asdict(arch), indent=2))
-    shutil.copy(src / "stats.json", tmp / "checkpoint" / STATS_FILE)
-    for d in (TEXT_TOKENIZER_DIR, FAST_TOKENIZER_DIR):
-        shutil.copytree(src / d, tmp / d)
+    """Write `dest` as a policy directory (`PolicyDir.write_checkpoint`: weights, arch, stats,
+    LeRobot's processor files; the run's tokenizers copied), replacing it whole."""
+    tmp = PolicyDir(dest.with_name(dest.name + ".tmp"))
+    run = PolicyDir(src)
+    shutil.rmtree(tmp.root, ignore_errors=True)
+    tmp.write_checkpoint(policy, arch, json.loads(_run_stats(src).read_text()))
+    shutil.copytree(run.text_tokenizer, tmp.text_tokenizer)
+    shutil.copytree(run.fast_tokenizer, tmp.fast_tokenizer)
     shutil.rmtree(dest, ignore_errors=True)
-    tmp.rename(dest)
+    tmp.root.rename(dest)
     return dest
 
 
@@ -295,36 +303,34 @@ def _write_config(cfg: TrainConfig, out: Path, resume: bool) -> None:
 
 def _copy_policy_files(init: Path, out: Path) -> None:
     """Warm start: the run uses the initial policy's tokenizers and statistics unchanged."""
-    from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR
-
-    for d in (TEXT_TOKENIZER_DIR, FAST_TOKENIZER_DIR):
-        shutil.rmtree(out / d, ignore_errors=True)
-        shutil.copytree(init / d, out / d)
-    shutil.copy(init / "checkpoint" / STATS_FILE, out / "stats.json")
+    initial, run = PolicyDir(init), PolicyDir(out)
+    for theirs, mine in ((initial.text_tokenizer, run.text_tokenizer), (initial.fast_tokenizer, run.fast_tokenizer)):
+        shutil.rmtree(mine, ignore_errors=True)
+        shutil.copytree(theirs, mine)
+    shutil.copy(initial.stats_file, _run_stats(out))
 
 
 def _fresh_stats(demos) -> dict:
     from .data import quantile_stats
 
-    stats = {"action": quantile_stats(demos.action), "observation.state": quantile_stats(demos.state)}
-    stats["action"]["q01"][-1], stats["action"]["q99"][-1] = 0.0, 1.0  # gripper: open/closed exactly +-1
-    return stats
+    # the gripper's command is pinned: open/closed normalise to exactly -1/+1
+    return {"action": quantile_stats(demos.action, gripper=ACTION_DIM - 1), "observation.state": quantile_stats(demos.state)}
 
 
 def _load_policy_files(cfg: TrainConfig, out: Path, image_size: int, warm_from: Path | None, report):
     """(policy, arch, fast) from the run's own tokenizer files; warm start loads the initial weights."""
-    from tokensteer_policy.tiny import FAST_TOKENIZER_DIR, TEXT_TOKENIZER_DIR
     from tokensteer_proto.fast import FastTokenizer
 
-    fast = FastTokenizer.load(out / FAST_TOKENIZER_DIR)
+    run = PolicyDir(out)
+    fast = FastTokenizer.load(run.fast_tokenizer)
     arch = cfg.arch(image_size)
-    policy = _policy(arch, out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, cfg.seed)
+    policy = _policy(arch, run.text_tokenizer, run.fast_tokenizer, cfg.seed)
     if warm_from is not None:
         from tokensteer_policy.lerobot_backend import load_policy
 
         from .transplant import transplant
 
-        init_policy = load_policy(warm_from / "checkpoint", out / TEXT_TOKENIZER_DIR, out / FAST_TOKENIZER_DIR, device="cpu")
+        init_policy = load_policy(PolicyDir(warm_from).checkpoint, run.text_tokenizer, run.fast_tokenizer, device="cpu")
         transplant(policy, init_policy.state_dict(), report)  # equal shapes copied; a new image geometry resampled
         report(f"[train] warm start from {warm_from}")
     return policy, arch, fast
@@ -349,7 +355,7 @@ def prepare(cfg: TrainConfig, report=print) -> Run:
     chunks = demos.chunks(HORIZON)
     if warm:
         _copy_policy_files(Path(cfg.init_from), out)
-    stats = json.loads((out / "stats.json").read_text()) if resume or warm else _fresh_stats(demos)
+    stats = json.loads(_run_stats(out).read_text()) if resume or warm else _fresh_stats(demos)
     norm = Normalizer("quantile", NormStats(q01=np.array(stats["action"]["q01"]), q99=np.array(stats["action"]["q99"])), ACTION_DIM)
     norm_chunks = norm.normalize(chunks)
     image_size = demos.exterior.shape[1]

@@ -194,6 +194,11 @@ class IntentService(Service):
         self.poll()
         self._send(self.pipeline.poll(self.clock.now()))
 
+    def plugins_settled(self, t: float) -> bool:
+        """On sim time: every plugin thread is asleep past sim time `t` (or gone)."""
+        assert isinstance(self.clock, SimClock)
+        return self.clock.settled(list(self._threads.values()), t)
+
     def on_clock_sync(self, request: SimTime) -> SimTime:
         """Lockstep: move to the sim's time, let every clock-driven plugin act at it (until each one
         sleeps past it), handle what they produced, then answer: the intent for this time is out."""

@@ -107,6 +107,15 @@ class PolicyService(Service):
         self.publish(self.keys.policy_spec, self._spec)
         self.log.info("spec changed", extra={"spec_version": engine.spec_version})
 
+    @property
+    def steering(self) -> SteeringTokens | None:
+        """The steering tokens a decode may use now (the newest accepted), None when none stand."""
+        return self._steering
+
+    def pending_traces(self) -> list[DecodeTrace]:
+        """The traces of decodes not published yet (they go out on the next tick), oldest first."""
+        return [self._trace(*entry) for entry in self._traces]
+
     # --------------------------------------------------------------- handlers
     def on_spec(self) -> PolicySpec:
         return self._spec
@@ -175,7 +184,7 @@ class PolicyService(Service):
                                 reason=f"decode failed: {type(exc).__name__}: {exc}"[:512], spec_version=self.engine.spec_version)
         r, c = inf.result, inf.chunk
         self.count("chunks_valid" if c.valid else "chunks_invalid")
-        actions = self._clip(c.actions) if c.valid else None
+        actions = self.clip(c.actions) if c.valid else None
         steered = r.window_width > 0
         self._traces.append((obs, r, c, self.engine.spec_version))
         return self.message(
@@ -185,7 +194,8 @@ class PolicyService(Service):
             spec_version=self.engine.spec_version, decode_ms=r.total_ms,
         )
 
-    def _clip(self, actions: np.ndarray) -> np.ndarray:
+    def clip(self, actions: np.ndarray) -> np.ndarray:
+        """A valid chunk's actions clipped to [-action_clip, action_clip] (counted when it changes them)."""
         limit = self.settings.action_clip
         if limit is None:
             return actions

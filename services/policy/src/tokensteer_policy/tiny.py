@@ -4,33 +4,33 @@ LeRobot 0.6.1 only knows the `gemma_2b` / `gemma_300m` widths and hard-codes the
 vocabulary (257152) and the SigLIP So400m vision tower. `architecture(arch)` temporarily swaps
 the Gemma config lookup and the PaliGemma constructor of `modeling_pi0_fast` so that the very
 same `PI0FastPolicy` / `PI0FastPytorch` classes build a tiny network. The override is written
-next to the checkpoint (`ARCH_FILE`) and re-applied by the loader, so a tiny checkpoint goes
-through the real `from_pretrained` path.
+next to the checkpoint (`policy_dir.ARCH_FILE`) and re-applied by the loader, so a tiny
+checkpoint goes through the real `from_pretrained` path.
 
-`build_tiny_checkpoint(root)` writes a complete, self-contained checkpoint: a text tokenizer
-(built with `tokenizers`: bos/eos/pad/unk, `Action`, `:`, `|`, `▁|`, prompt words, the 256 state
-bins, FAST ids mapped to the top of the vocabulary as LeRobot maps them), a FAST processor
-directory (`tokensteer_proto.fast`), the policy (`save_pretrained`) and `stats.json`.
+`build_tiny_checkpoint(root)` writes a complete, self-contained policy directory (`PolicyDir`):
+a text tokenizer (built with `tokenizers`: bos/eos/pad/unk, `Action`, `:`, `|`, `▁|`, prompt
+words, the 256 state bins, FAST ids mapped to the top of the vocabulary as LeRobot maps them), a
+FAST processor directory (`tokensteer_proto.fast`) and the checkpoint (`PolicyDir.write_checkpoint`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-ARCH_FILE = "tokensteer_arch.json"
-"""Architecture override stored in a checkpoint directory (absent for real checkpoints)."""
-STATS_FILE = "stats.json"
-"""Normalisation statistics `{"action": {"q01": [...], ...}, "observation.state": {...}}`."""
-TEXT_TOKENIZER_DIR = "text_tokenizer"
-FAST_TOKENIZER_DIR = "fast_tokenizer"
+from .policy_dir import PolicyDir
+# The policy directory's names belong to `PolicyDir` (policy_dir.py); re-exported here only for
+# code written before they moved (new code imports them from policy_dir).
+from .policy_dir import ARCH_FILE, CHECKPOINT_DIR, FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR  # noqa: F401
+
 SKIP_TOKENS = 128
+"""LeRobot's offset of the FAST ids below the top of the text vocabulary (FAST id t is text id
+`vocab_size - 1 - SKIP_TOKENS - t`)."""
 
 _LOCK = threading.RLock()
 
@@ -97,12 +97,6 @@ def architecture(arch: TinyArch | None) -> Iterator[None]:
             mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma = orig_cfg, orig_cls
 
 
-def read_arch(checkpoint: str | Path) -> TinyArch | None:
-    """The architecture override of a checkpoint directory, or None for a standard one."""
-    path = Path(checkpoint) / ARCH_FILE
-    return TinyArch(**json.loads(path.read_text())) if path.is_file() else None
-
-
 def build_text_tokenizer(directory: str | Path, vocab_size: int, fast_vocab: int, words: tuple[str, ...] = DEFAULT_WORDS) -> Path:
     """A word-level text tokenizer in PaliGemma's layout (pad 0, eos 1, bos 2, unk 3; FAST id t at
     `vocab_size - 1 - 128 - t`), saved where `AutoTokenizer.from_pretrained` reads it. It adds BOS
@@ -146,9 +140,12 @@ class TinyCheckpoint:
     """Paths of a checkpoint written by `build_tiny_checkpoint`."""
 
     root: Path
+    """The checkpoint directory (`PolicyDir.checkpoint`)."""
     text_tokenizer: Path
     fast_tokenizer: Path
     arch: TinyArch = field(default_factory=TinyArch)
+    policy_dir: PolicyDir | None = None
+    """The whole policy directory (`root` is its `checkpoint`)."""
 
 
 def tiny_config(arch: TinyArch | None, text_dir: Path, fast_dir: Path, horizon: int = 10, action_dim: int = 8,
@@ -202,15 +199,15 @@ def build_tiny_policy(arch: TinyArch, text_dir: Path, fast_dir: Path, seed: int 
 def build_tiny_checkpoint(root: str | Path, arch: TinyArch = TinyArch(), *, seed: int = 0, fast_vocab: int = 256,
                           horizon: int = 10, action_dim: int = 8, stats: dict | None = None,
                           fast_chunks: np.ndarray | None = None) -> TinyCheckpoint:
-    """Write tokenizers, a random tiny π0-FAST (`save_pretrained`) and stats under `root`."""
+    """Write tokenizers, a random tiny π0-FAST and stats as a policy directory at `root`."""
     from tokensteer_proto.fast import FastTokenizer
 
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    layout = PolicyDir(Path(root))
+    layout.root.mkdir(parents=True, exist_ok=True)
     chunks = random_chunks(400, horizon, action_dim, seed) if fast_chunks is None else fast_chunks
     fast = FastTokenizer.fit(chunks, scale=10.0, vocab_size=fast_vocab)
-    fast_dir = fast.save(root / FAST_TOKENIZER_DIR)
-    text_dir = build_text_tokenizer(root / TEXT_TOKENIZER_DIR, arch.vocab_size, fast.vocab_size)
+    fast_dir = fast.save(layout.fast_tokenizer)
+    text_dir = build_text_tokenizer(layout.text_tokenizer, arch.vocab_size, fast.vocab_size)
     policy = build_tiny_policy(arch, text_dir, fast_dir, seed, horizon=horizon, action_dim=action_dim)
     if stats is None:
         rng = np.random.default_rng(seed + 1)
@@ -218,25 +215,5 @@ def build_tiny_checkpoint(root: str | Path, arch: TinyArch = TinyArch(), *, seed
             "action": {"q01": rng.uniform(-1.5, -0.5, action_dim).tolist(), "q99": rng.uniform(0.5, 1.5, action_dim).tolist()},
             "observation.state": {"q01": [-2.8] * (action_dim - 1) + [0.0], "q99": [2.8] * (action_dim - 1) + [1.0]},
         }
-    ckpt = save_checkpoint(policy, root / "checkpoint", arch, stats)
-    return TinyCheckpoint(root=ckpt, text_tokenizer=text_dir, fast_tokenizer=fast_dir, arch=arch)
-
-
-def save_checkpoint(policy, directory: str | Path, arch: TinyArch | None, stats: dict, *, lerobot_processors: bool = True) -> Path:
-    """Save a (trained or random) PI0FastPolicy as a checkpoint the policy service loads:
-    `save_pretrained` output, the architecture override (tiny models), `stats.json` and, unless
-    disabled, LeRobot's own pre/post-processor files (whose normaliser holds the same stats)."""
-    ckpt = Path(directory)
-    policy.save_pretrained(ckpt)
-    if arch is not None:
-        (ckpt / ARCH_FILE).write_text(json.dumps(asdict(arch), indent=2))
-    (ckpt / STATS_FILE).write_text(json.dumps(stats, indent=2))
-    if lerobot_processors:
-        import torch
-        from lerobot.policies.pi0_fast.processor_pi0_fast import make_pi0_fast_pre_post_processors
-
-        tensors = {f: {k: torch.tensor(v, dtype=torch.float32) for k, v in d.items()} for f, d in stats.items()}
-        pre, post = make_pi0_fast_pre_post_processors(policy.config, tensors)
-        pre.save_pretrained(ckpt)
-        post.save_pretrained(ckpt)
-    return ckpt
+    ckpt = layout.write_checkpoint(policy, arch, stats)
+    return TinyCheckpoint(root=ckpt, text_tokenizer=text_dir, fast_tokenizer=fast_dir, arch=arch, policy_dir=layout)

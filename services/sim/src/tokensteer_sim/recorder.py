@@ -10,6 +10,7 @@ LeRobot's dataset package imports torch; it is imported here lazily, only when r
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 from dataclasses import dataclass
@@ -19,6 +20,8 @@ from typing import Any, get_args
 import numpy as np
 from tokensteer_proto import robot
 from tokensteer_proto.messages import Direction
+
+log = logging.getLogger(__name__)
 
 DIRECTIONS = ("none", *get_args(Direction))
 """`steering.direction` is stored as an index into this tuple (the protocol's order; "none": not steered)."""
@@ -102,10 +105,13 @@ class EpisodeRecorder:
         return self.final
 
     def abort(self) -> None:
+        """Drop the episode: LeRobot's buffer cleared (best effort, logged when it fails: the
+        directory goes either way) and its temporary directory removed, so nothing partial is kept."""
         try:
             self.dataset.clear_episode_buffer()
         except Exception:
-            pass
+            log.warning("could not clear LeRobot's episode buffer of %s; removing the directory anyway", self.tmp,
+                        exc_info=True)
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 

@@ -292,14 +292,14 @@ class SimService(Service):
                              time.time() + self.settings.chunk_deadline_s, ext, wrist)
         replies = self._replies
 
-        def on_reply(reply: Any) -> None:  # zenoh thread: enqueue only
+        def on_reply(reply: Any) -> None:  # zenoh thread: enqueue only (the service thread counts and logs)
             try:
                 if reply.ok is not None:
                     replies.append((token, reply.ok.payload.to_bytes(), None))
                 else:
                     replies.append((token, None, reply.err.payload.to_bytes().decode("utf-8", "replace")))
-            except Exception:
-                pass
+            except Exception as exc:  # a reply whose payload cannot be read: handled as an error reply
+                replies.append((token, None, f"unreadable reply: {type(exc).__name__}: {exc}"[:200]))
 
         self.session.get(self.keys.policy_infer, on_reply, payload=codec.encode(obs), timeout=self.settings.chunk_deadline_s)
         self.count("queries")
