@@ -61,7 +61,8 @@ class Failing(Service):
 
     def setup(self) -> None:
         self.serve(self.keys.policy_spec, None, self.spec)
-        self.serve(self.keys.policy_infer, DirectionIntent, lambda req: time.sleep(0.01) or req)  # slower than a flood
+        # slower than a flood, however loaded the machine that sends it (256 queued take 13 s)
+        self.serve(self.keys.policy_infer, DirectionIntent, lambda req: time.sleep(0.05) or req)
         self.calls = 0
 
     def spec(self) -> PolicySpec:
