@@ -11,7 +11,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,8 @@ from tokensteer.experiments.trials import Trial, control, steer_script  # noqa: 
 from tokensteer_policy.policy_dir import PolicyDir
 from tokensteer_policy.settings import EMBEDDED_EXECUTE_STEPS  # noqa: E402
 from tokensteer_proto.messages import SteeringControl  # noqa: E402
+from tokensteer_proto.settings import startup_timeout_s  # noqa: E402
+from tokensteer_proto.testing import wait_until  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 CASES = [(10000, "left"), (10001, None), (10002, "forward")]
@@ -142,21 +143,20 @@ def test_every_experiment_runs_end_to_end_and_writes_its_report(all_run):
 
 @pytest.mark.e2e
 @pytest.mark.timeout(2400)
-def test_a_killed_run_resumed_ends_with_the_records_of_an_uninterrupted_one(all_run, tmp_path):
+def test_a_killed_run_resumed_ends_with_the_records_of_an_uninterrupted_one(all_run, fast, tmp_path):
+    """`tokensteer experiment` killed mid-run and run again resumes its records. It joins the
+    module's deployment (as `all_run` did): what is under test is the record store, not a start."""
     out, _ = all_run
     command = [sys.executable, "-m", "tokensteer", "experiment", "window", "--trials", "1", "--max-steps", "12",
-               "--out", str(tmp_path / "window")]
+               "--out", str(tmp_path / "window"), "--connect", fast.router_endpoints[0], "--namespace", fast.keys.namespace]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     records = tmp_path / "window" / "records.jsonl"
-    deadline = time.monotonic() + 900  # a loaded machine takes minutes to start the policy
-    while time.monotonic() < deadline and proc.poll() is None:
-        if records.is_file() and len(records.read_text().splitlines()) >= 5:
-            break
-        time.sleep(0.05)
+    wait_until(lambda: proc.poll() is not None or (records.is_file() and len(records.read_text().splitlines()) >= 5),
+               startup_timeout_s(), interval_s=0.05)
     assert proc.poll() is None, "the run ended before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)  # its services get SIGTERM from the kernel (they die with it)
+    os.killpg(proc.pid, signal.SIGKILL)  # in the middle of a trial (the deployment it joined goes on)
     proc.wait(10)
     partial = len(RecordStore(tmp_path / "window").load())
     assert 5 <= partial < 16
