@@ -26,7 +26,7 @@ from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent, RawIntentSample
 from tokensteer_proto.settings import ZenohSettings
-from tokensteer_proto.testing import LAG_S, service_env, wait_alive
+from tokensteer_proto.testing import LAG_S, service_env, wait_alive, wait_until
 
 pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
 
@@ -163,15 +163,11 @@ def test_replayed_neural_recording_becomes_direction_intents(router, namespace, 
                   TOKENSTEER_PLUGIN_OPTIONS__NEURAL_REPLAY__PATH=str(path))
     try:
         wait_alive(client, keys.alive("intent"), proc=proc)
-        deadline = time.time() + rec.duration_s + 15 + LAG_S
         events: list[tuple[float, str, object]] = []
-        while time.time() < deadline:
-            events += col.drain()
-            if any(k == "raw" and m.kind == "release" for _, k, m in events):
-                time.sleep(0.3)
-                events += col.drain()
-                break
-            time.sleep(0.05)
+        # the recording's end: its raw release, then the filtered release that follows it
+        ended = lambda: next((t for t, k, m in events if k == "raw" and m.kind == "release"), None)  # noqa: E731
+        wait_until(lambda: events.extend(col.drain()) or (ended() is not None and any(
+            k == "dir" and t >= ended() and not m.active for t, k, m in events)), rec.duration_s + 15 + LAG_S, interval_s=0.05)
     finally:
         _stop(proc)
     raws = [(t, m) for t, k, m in events if k == "raw"]

@@ -13,9 +13,9 @@ import pytest
 
 from tokensteer_proto import codec, fast, robot
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent, RobotState, SteeringTokens
+from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent, RobotState, ServiceHealth, SteeringRelease, SteeringTokens
 from tokensteer_proto.normalize import Normalizer
-from tokensteer_proto.testing import service_env, wait_alive
+from tokensteer_proto.testing import LAG_S, service_env, wait_alive, wait_until
 
 pytest.importorskip("tokensteer_kinematics")
 from tokensteer_kinematics.model import default_model  # noqa: E402
@@ -41,6 +41,10 @@ def test_direction_comes_back_as_tokens_that_decode_to_the_joint_velocity_chunk(
     qable = client.declare_queryable(keys.policy_spec, lambda q: (served.append(1), q.reply(q.key_expr, codec.encode(spec))))
     got: queue.Queue[SteeringTokens] = queue.Queue()
     sub = client.declare_subscriber(keys.steering_tokens, lambda s: got.put(codec.decode(s.payload.to_bytes(), SteeringTokens)))
+    released: list[SteeringRelease] = []
+    release_sub = client.declare_subscriber(keys.steering_release, lambda s: released.append(codec.decode(s.payload.to_bytes(), SteeringRelease)))
+    beats: list[ServiceHealth] = []
+    health_sub = client.declare_subscriber(keys.health("kinematics"), lambda s: beats.append(codec.decode(s.payload.to_bytes(), ServiceHealth)))
     q = random_reachable_q(np.random.default_rng(4), 1)[0]
     stop = threading.Event()
 
@@ -56,19 +60,16 @@ def test_direction_comes_back_as_tokens_that_decode_to_the_joint_velocity_chunk(
     thread = threading.Thread(target=sim, daemon=True)
     thread.start()
     try:
-        wait_alive(client, keys.alive("kinematics"), 30)
-        deadline = time.monotonic() + 10
-        while not served and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert served, "the service never asked for the policy spec"
-        time.sleep(0.3)
+        wait_alive(client, keys.alive("kinematics"))
+        wait_until(lambda: served, message="the service never asked for the policy spec")
+        wait_until(lambda: any(b.state == "ok" for b in beats), message="kinematics never had the spec")  # its heartbeat says so
         tokenizer, norm, model = fast.load_blob(dict(spec.tokenizer_files)), Normalizer.from_spec(spec), default_model()
         for seq, (name, u) in enumerate(DIRECTION_VECTORS.items(), start=1):
             client.put(keys.intent_direction, codec.encode(DirectionIntent.now(
                 "intent.e2e", seq, active=True, source="e2e", direction=name, vector=np.array(u), magnitude=0.5, confidence=1.0)))
-            tokens = got.get(timeout=5)
+            tokens = got.get(timeout=LAG_S)
             while tokens.direction != name:
-                tokens = got.get(timeout=5)
+                tokens = got.get(timeout=LAG_S)
             assert tokens.spec_version == "e2e-1" and tokens.expires == pytest.approx(tokens.stamp + 0.5)
             decoded = norm.unnormalize(tokenizer.decode(tokens.ids, spec.horizon, spec.action_dim))
             intended, scale = steering_chunk(name, None, 0.5, q, 0.0, spec)
@@ -79,13 +80,16 @@ def test_direction_comes_back_as_tokens_that_decode_to_the_joint_velocity_chunk(
             moved = model.jacobian(q) @ decoded[0, :7]
             assert moved @ np.asarray(u) / np.linalg.norm(moved) > 0.98
         client.put(keys.intent_direction, codec.encode(DirectionIntent.now("intent.e2e", 99, active=False, source="e2e")))
-        time.sleep(0.3)
-        while not got.empty():
+        wait_until(lambda: released, message="the release was never announced")
+        while not got.empty():  # tokens made before the release came before it (one sender, in order)
             got.get_nowait()
-        time.sleep(0.4)
+        after = released[0].stamp
+        wait_until(lambda: any(b.stamp > after for b in beats))  # the service went on (a heartbeat after it)
         assert got.empty(), "tokens kept coming after the intent was released"
     finally:
         stop.set()
         thread.join(timeout=2)
         sub.undeclare()
+        release_sub.undeclare()
+        health_sub.undeclare()
         qable.undeclare()

@@ -63,13 +63,14 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
     sub = client.declare_subscriber(keys.policy_trace, lambda s: traces.put(codec.decode(s.payload.to_bytes(), DecodeTrace)))
     seq = iter(range(1, 1000))
 
-    def steer(ttl=5.0, spec_version=spec.spec_version, episode="ep"):
-        now = time.time()
-        msg = SteeringTokens(stamp=now, seq=next(seq), sender="kin.test", ids=ids, chunk=np.zeros((10, 8)),
+    def steer(ttl=5.0, spec_version=spec.spec_version, episode="ep", age=0.0):
+        """Tokens made `age` seconds ago. No wait after: this session's put reaches the policy
+        before its next query, and the policy takes in steering and control before each decode."""
+        made = time.time() - age
+        msg = SteeringTokens(stamp=made, seq=next(seq), sender="kin.test", ids=ids, chunk=np.zeros((10, 8)),
                              direction="left", vector=np.array([0.0, 1.0, 0.0]), magnitude=0.5, q=np.zeros(7),
-                             horizon=10, spec_version=spec_version, episode_id=episode, expires=now + ttl)
+                             horizon=10, spec_version=spec_version, episode_id=episode, expires=made + ttl)
         client.put(keys.steering_tokens, codec.encode(msg))
-        time.sleep(0.15)
 
     def infer(step=0, episode="ep"):
         obs = make_obs(step, episode_id=episode)
@@ -90,8 +91,7 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
         assert chunk.steered and chunk.direction == "left" and (chunk.window_start, chunk.window_width) == (0, 2)
         assert trace.forced.tolist()[:3] == [True, True, False] and trace.ids[:2].tolist() == ids[:2].tolist()
 
-        steer(ttl=0.05)  # newest tokens, but stale by the time of the query
-        time.sleep(0.2)
+        steer(ttl=0.05, age=1.0)  # the newest tokens, but expired before the query
         chunk, trace = infer(2)
         assert not chunk.steered and not trace.forced.any()
 
@@ -105,10 +105,8 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
 
         steer()
         client.put(keys.policy_control, codec.encode(SteeringControl.now("test", 1, enabled=False)))
-        time.sleep(0.2)
         assert not infer(5)[0].steered
         client.put(keys.policy_control, codec.encode(SteeringControl.now("test", 2, enabled=True, window_start=1, window_width=3)))
-        time.sleep(0.2)
         chunk, trace = infer(6)
         assert (chunk.window_start, chunk.window_width) == (1, 3)
         assert trace.forced.tolist()[:5] == [False, True, True, True, False]
@@ -117,14 +115,12 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
         # the steering rule is chosen over Zenoh too, and the trace says which one decoded
         client.put(keys.policy_control, codec.encode(SteeringControl.now(
             "test", 3, enabled=True, window_start=0, window_width=3, rule=SteeringRule(kind="soft", beta=1e9))))
-        time.sleep(0.2)
         steer(ttl=60.0)  # fresh tokens for each rule's decode, however slow the machine
         chunk, trace = infer(8)
         assert trace.rule == SteeringRule(kind="soft", beta=1e9) and chunk.steered and not trace.forced.any()
         assert trace.ids[:3].tolist() == ids[:3].tolist()  # beta -> inf: the steering tokens, chosen not forced
         client.put(keys.policy_control, codec.encode(SteeringControl.now(
             "test", 4, enabled=True, window_start=0, window_width=4, rule=SteeringRule(kind="adaptive"))))
-        time.sleep(0.2)
         steer(ttl=60.0)
         chunk, trace = infer(9)
         assert trace.rule.kind == "adaptive" and (trace.window_start, trace.window_width) == (0, 4)
