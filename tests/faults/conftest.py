@@ -19,14 +19,14 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from tokensteer.definitions import ServiceDefinition, load_definitions
+from tokensteer.client import DeploymentSettings, IntentSetup, PolicySetup, SimSetup, service_definitions
 from tokensteer.launcher import Launcher
 from tokensteer_proto import codec
 from tokensteer_proto.errors import DecodeError
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent, Message, RobotState, ServiceHealth, SteeringTokens
 from tokensteer_proto.settings import ZenohSettings
-from tokensteer_proto.testing import LAG_S, unique_namespace
+from tokensteer_proto.testing import LAG_S, unique_namespace, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 PERIOD = 1.0 / 15.0
@@ -43,23 +43,14 @@ WAIT_S = LAG_S
 """How long a test waits for something that takes a second on an idle machine (an event, steering
 coming back): a deadline for a hang, not a timing check."""
 
-OVERRIDES: dict[str, dict[str, str]] = {
-    "intent": {"TOKENSTEER_INTENT_PLUGINS": "scripted",
-               "TOKENSTEER_PLUGIN_OPTIONS": '{"scripted": {"script": "1.5 left, 0.5 rest", "loop": true, "rate_hz": 50}}'},
-    "sim": {"TOKENSTEER_REAL_TIME": "true", "TOKENSTEER_CHUNK_TIMEOUT_S": str(CHUNK_TIMEOUT_S),
-            "TOKENSTEER_POLICY_SPEC_TIMEOUT_S": "5"},
-    "policy": {"HF_HUB_OFFLINE": "1", "TOKENSTEER_INFER_MAX_WAIT_S": str(CHUNK_TIMEOUT_S)},
-    "kinematics": {},
-}
-
-
-def definitions(extra: dict[str, dict[str, str]] | None = None) -> list[ServiceDefinition]:
-    """compose.yaml's services with the fault suite's settings on top."""
-    out = []
-    for d in load_definitions(REPO / "compose.yaml"):
-        env = {**d.environment, **OVERRIDES.get(d.name, {}), **(extra or {}).get(d.name, {})}
-        out.append(ServiceDefinition(d.name, d.command, env))
-    return out
+def settings(record_root: Path | None = None) -> DeploymentSettings:
+    """compose.yaml's services with the fault suite's settings: the scripted user steering in a
+    loop, the embedded policy, the sim at 15 Hz wall clock (recording under `record_root`, if given)."""
+    return DeploymentSettings(
+        intent=IntentSetup(plugins=("scripted",), plugin_options={"scripted": {"script": "1.5 left, 0.5 rest", "loop": True,
+                                                                                "rate_hz": 50}}),
+        policy=PolicySetup(infer_max_wait_s=CHUNK_TIMEOUT_S),
+        sim=SimSetup(real_time=True, chunk_timeout_s=CHUNK_TIMEOUT_S, policy_spec_timeout_s=5, record_root=record_root))
 
 
 class Recorder:
@@ -87,14 +78,13 @@ class Recorder:
 class Deployment:
     """A running deployment and what it said."""
 
-    def __init__(self, state_dir: Path, *, record: bool = False, extra: dict[str, dict[str, str]] | None = None) -> None:
+    def __init__(self, state_dir: Path, *, record: bool = False) -> None:
         self.lines: list[str] = []
         os.environ["TOKENSTEER_STATE_DIR"] = str(state_dir)  # the launcher's log directory
         self.record_root = state_dir / "episodes"
-        if record:  # the sim imports LeRobot's dataset writer: minutes more to start on a loaded machine
-            recording = {"TOKENSTEER_RECORD": "true", "TOKENSTEER_RECORD_ROOT": str(self.record_root)}
-            extra = {**(extra or {}), "sim": {**recording, **(extra or {}).get("sim", {})}}
-        self.launcher = Launcher(definitions(extra), namespace=unique_namespace("faults"), report=self._report)
+        # recording: the sim imports LeRobot's dataset writer, minutes more to start on a loaded machine
+        definitions = service_definitions(settings(self.record_root if record else None), REPO / "compose.yaml")
+        self.launcher = Launcher(definitions, namespace=unique_namespace("faults"), report=self._report)
         self.keys: Keys = self.launcher.keys
         self.launcher.start()
         self._stop = threading.Event()
@@ -125,14 +115,14 @@ class Deployment:
 
     def wait_line(self, pattern: str, after: float, timeout_s: float) -> float:
         """When the launcher reported a line containing `pattern` (at or after `after`)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        def reported() -> float | None:
             for line in list(self.lines):
                 at, text = line.split(" ", 1)
                 if float(at) >= after and pattern in text:
                     return float(at)
-            time.sleep(0.05)
-        raise AssertionError(f"launcher never reported {pattern!r}; it said:\n" + "\n".join(self.lines))
+            return None
+
+        return wait_until(reported, timeout_s, lambda: f"launcher never reported {pattern!r}; it said:\n" + "\n".join(self.lines))
 
     # ----- episodes ---------------------------------------------------------------------------
     def command(self, timeout_s: float = 60.0, **fields) -> EpisodeEvent:
@@ -185,14 +175,19 @@ class Deployment:
             raise
         return beats[0].counters
 
+    def counters_until(self, service: str, done: Callable[[dict[str, int]], bool], after: float,
+                       timeout_s: float = WAIT_S) -> dict[str, int]:
+        """The counters of the first heartbeat of `service` sent after `after` for which
+        `done(counters)` holds (a flood's backlog is still being worked through before it)."""
+        found: list[dict[str, int]] = []
+        self.wait_for(lambda: found.extend(h.counters for h in self.health.since(after)
+                                           if h.service == service and h.stamp > after and done(h.counters)) or found,
+                      timeout_s, f"{service}'s counters never got there: {self.counters(service, after)}")
+        return found[0]
+
     @staticmethod
     def wait_for(cond: Callable[[], object], timeout_s: float, message: str) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if cond():
-                return
-            time.sleep(0.02)
-        raise AssertionError(message)
+        wait_until(cond, timeout_s, message)
 
     def close(self) -> dict[str, int | None]:
         try:

@@ -112,8 +112,8 @@ def test_ten_thousand_malformed_messages_on_every_key(deployment: Deployment, me
             answers += _ask_all(d.session, key, [p for _, p in batch])
         sent[service] += len(batch)
     t1 = time.time()
-    time.sleep(2.5)  # > two heartbeats
-    after = {s: d.counters(s, time.time()) for s in SERVICES}
+    # each service's counters once its backlog is worked through: every payload sent counted
+    after = {s: d.counters_until(s, lambda c, s=s: _counted(c) - _counted(before[s]) >= sent[s], t1) for s in SERVICES}
     total = sum(sent.values())
     assert total >= 10_000
     for s in SERVICES:
@@ -152,7 +152,9 @@ def test_a_flood_at_the_size_limit_cannot_exhaust_memory(deployment: Deployment,
         for key in keys:
             answers = _ask_all(d.session, key, [hostile.at_limit(expect[key])] * 24 + [hostile.oversized()] * 4, timeout_s=60)
             assert "ok" not in answers
-    time.sleep(2.5)
+    flooded = time.time()
+    for s in SERVICES:  # a heartbeat after the flood from each: its loop came round (the peak RSS is reached)
+        d.counters(s, flooded)
     rss_after = {s: _rss_kib(pids[s]) for s in SERVICES}
     growth_mib = {s: round((rss_after[s][1] - rss_before[s][1]) / 1024, 1) for s in SERVICES}
     for s in SERVICES:
@@ -216,8 +218,8 @@ def test_schema_valid_hostile_messages_never_steer(deployment: Deployment, measu
     t1 = time.time()
     d.wait_for(lambda: any(tr.window_width > 0 for tr in d.traces.since(t1)), WAIT_S,
                f"legit steering did not survive the hostile tokens: policy {d.counters('policy', time.time())}")
-    time.sleep(1.5)
-    after_policy, after_kin = d.counters("policy", time.time()), d.counters("kinematics", time.time())
+    now = time.time()  # the counters of a heartbeat after that (everything sent is in by then)
+    after_policy, after_kin = d.counters("policy", now), d.counters("kinematics", now)
     windows = _legit_windows(d)
     steered = [tr for tr in d.traces.since(t0) if tr.window_width > 0]
     forced = [tuple(int(i) for i in tr.ids[tr.forced]) for tr in steered]
@@ -289,8 +291,8 @@ def test_a_hostile_policy_cannot_move_the_arm(deployment: Deployment, measured: 
     finally:
         impostor.undeclare()
         answered = len(served)
-        time.sleep(1.0)  # the last reply reaches the sim
-        after = d.counters("sim", time.time())  # the policy still frozen: nothing else answers meanwhile
+        # the last reply reaches the sim: counted in a heartbeat after it (the policy still frozen: nothing else answers)
+        after = d.counters_until("sim", lambda c: c.get("invalid_chunks", 0) > before.get("invalid_chunks", 0), time.time())
         thawed = time.time()
         os.kill(d.pid("policy"), signal.SIGCONT)
     hold = next(e for e in d.events.since(0) if e.episode_id == started.episode_id and e.kind == "hold" and e.stamp >= t0 - 2)

@@ -105,7 +105,7 @@ def test_steering_source_lost_steering_stops_and_comes_back(deployment: Deployme
     try:
         # what is in flight may still be used until it expires; nothing after
         limit = STEERING_TTL_S + (INTENT_HOLD_S if victim == "intent" else 0.0)
-        time.sleep(limit + 1.5)
+        time.sleep(limit + 1.5)  # the observation window: past every expiry of what was in flight
         # the newest tokens kinematics made (the hostile-input tests' forged ones are refused on arrival)
         last_expiry = max(t.expires for t in d.tokens.since(0) if t.sender.startswith("kinematics."))
         assert last_expiry <= t0 + limit + 0.5, "tokens kept coming after their source was lost"
@@ -115,7 +115,7 @@ def test_steering_source_lost_steering_stops_and_comes_back(deployment: Deployme
         last_start = max([tr.stamp - tr.total_ms / 1000 for tr in steered], default=t0)
         assert last_start <= last_expiry + TRACE_LAG_S, (last_start - last_expiry)
         quiet = time.time()
-        time.sleep(1.0)
+        time.sleep(1.0)  # an observation window in which nothing stale may be injected
         assert not [tr for tr in _steered_after(d, quiet) if tr.stamp - tr.total_ms / 1000 > last_expiry + TRACE_LAG_S], \
             "stale steering was injected"
         assert any(s.episode_id == started.episode_id for s in d.states.since(quiet))  # the episode goes on unsteered

@@ -51,8 +51,7 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
             episodes.append(d.command(action="start", task="block_bowl", seed=31 + len(episodes), max_steps=100_000).episode_id)
     d.command(action="stop")
     t1 = time.time()
-    time.sleep(2.5)
-    after = {s: d.counters(s, time.time()) for s in SERVICES}
+    after = {s: d.counters(s, t1) for s in SERVICES}  # each service's first heartbeat after the soak
     for s in SERVICES:
         assert d.running(s) and d.pid(s) == pids[s], f"{s} exited during the soak"
     states = sorted((m for m in d.states.since(t0) if m.episode_id in episodes and m.stamp <= t1), key=lambda m: (m.stamp))
