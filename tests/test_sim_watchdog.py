@@ -23,7 +23,7 @@ import zenoh
 from tokensteer_proto import codec
 from tokensteer_proto.messages import EpisodeCommand, EpisodeEvent, RobotState
 from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
-from tokensteer_proto.testing import LAG_S, RouterProcess, service_env, unique_namespace, wait_alive
+from tokensteer_proto.testing import LAG_S, RouterProcess, service_env, unique_namespace, wait_alive, wait_until
 from tokensteer_proto.keys import Keys
 
 REPO = Path(__file__).resolve().parents[1]
@@ -74,23 +74,16 @@ class Rig:
             raise AssertionError(reply.err.payload.to_string())
         raise AssertionError("no reply from the sim")
 
-    def wait_event(self, episode_id: str, kind: str, timeout: float = 30.0) -> EpisodeEvent:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for e in list(self.events):
-                if e.episode_id == episode_id and e.kind == kind:
-                    return e
-            time.sleep(0.01)
-        raise AssertionError(f"no {kind} for {episode_id}: {[(e.episode_id, e.kind) for e in self.events]}")
+    def wait_event(self, episode_id: str, kind: str, timeout: float = LAG_S) -> EpisodeEvent:
+        return wait_until(lambda: next((e for e in list(self.events) if e.episode_id == episode_id and e.kind == kind), None),
+                          timeout, lambda: f"no {kind} for {episode_id}: {[(e.episode_id, e.kind) for e in self.events]}")
 
-    def wait_moving(self, episode_id: str, timeout: float = 20.0) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
+    def wait_moving(self, episode_id: str, timeout: float = LAG_S) -> None:
+        def moving() -> bool:
             recent = [s for s in self.states[-3:] if s.episode_id == episode_id]
-            if len(recent) == 3 and all(abs(s.joint_velocity[0] - 0.4) < 0.03 for s in recent):
-                return
-            time.sleep(0.01)
-        raise AssertionError("the arm never moved under the fake policy")
+            return len(recent) == 3 and all(abs(s.joint_velocity[0] - 0.4) < 0.03 for s in recent)
+
+        wait_until(moving, timeout, "the arm never moved under the fake policy")
 
     def close(self) -> None:
         for s in self._subs:
@@ -152,10 +145,8 @@ def _check_hold(rig: Rig, freeze) -> None:
         hold = rig.wait_event(started.episode_id, "hold", timeout=LAG_S)
         deadline = hold.detail["deadline_wall"]
         ours = lambda: [s for s in list(rig.states) if s.episode_id == started.episode_id]  # noqa: E731
-        end = time.monotonic() + LAG_S
-        while len([s for s in ours() if s.stamp >= deadline]) < 12:  # the loop keeps running, holding
-            assert time.monotonic() < end, f"the sim stopped stepping after the hold: {len(ours())} states"
-            time.sleep(0.05)
+        wait_until(lambda: len([s for s in ours() if s.stamp >= deadline]) >= 12,  # the loop keeps running, holding
+                   message=lambda: f"the sim stopped stepping after the hold: {len(ours())} states")
         states = ours()
         after = [s for s in states if s.stamp >= deadline]
         assert all(s.holding for s in after), "an action was executed after the chunk deadline"

@@ -11,7 +11,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from tokensteer_proto.messages import CameraFrames
 
 from tokensteer.client import Deployment, PolicySetup, SimSetup
 from tokensteer.demo import DemoOptions, demo_settings
-from tokensteer_proto.testing import free_port, unique_namespace
+from tokensteer_proto.testing import free_port, unique_namespace, wait_until
 
 # Deadlines catch hangs; on a loaded 2-core box five processes importing torch and rerun take minutes
 # to come up (a process that dies is seen at once), so they are generous.
@@ -91,13 +90,13 @@ def camera_match(png: bytes, frame: np.ndarray) -> float:
 
 
 def _wait(condition, timeout_s: float, what: str, proc: subprocess.Popen | None = None, log: Path | None = None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
+    """`wait_until`, ended at once (with the view's log) when the view exits first."""
+    def done() -> bool:
         if proc is not None and proc.poll() is not None:
             raise AssertionError(f"{what}: the view exited ({proc.returncode}): {log.read_text()[-3000:] if log else ''}")
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout_s:.0f} s" + (f": {log.read_text()[-3000:]}" if log else ""))
-        time.sleep(0.2)
+        return bool(condition())
+
+    wait_until(done, timeout_s, lambda: what + (f": {log.read_text()[-3000:]}" if log else ""), interval_s=0.2)
 
 
 def _logged(log: Path, msg: str, **fields: object) -> bool:
