@@ -32,3 +32,25 @@ def fast_tok(tiny_ckpt):
     from tokensteer_proto.fast import FastTokenizer
 
     return FastTokenizer.load(tiny_ckpt.fast_tokenizer)
+
+
+@pytest.fixture(scope="session")
+def openpi_fixture():
+    """The tiny π0-FAST reference made by openpi's own JAX code (`shared/fixtures/openpi_pi0fast_tiny`,
+    beside the repository; `TOKENSTEER_OPENPI_FIXTURE` overrides)."""
+    import os
+    from pathlib import Path
+
+    path = Path(os.environ.get("TOKENSTEER_OPENPI_FIXTURE") or
+                Path(__file__).resolve().parents[3].parent / "shared" / "fixtures" / "openpi_pi0fast_tiny")
+    if not (path / "params").is_dir() or not (path / "reference.npz").is_file():
+        pytest.skip(f"openpi reference fixture not found at {path} (it lives in shared/fixtures beside the repo)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def converted_openpi(openpi_fixture, tmp_path_factory):
+    """The fixture converted by `convert_openpi`, with the project's stand-in tokenizers."""
+    from tokensteer_policy.convert import convert_openpi
+
+    return convert_openpi(openpi_fixture, tmp_path_factory.mktemp("openpi") / "policy", standin_tokenizers=True)

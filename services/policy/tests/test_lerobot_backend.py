@@ -30,8 +30,8 @@ def grammar(codec):
     return codec.grammar()
 
 
-def model(policy, stats, layout="training"):
-    return Pi0FastModel(policy, layout=layout, state_q01=stats[0], state_q99=stats[1])
+def model(policy, stats, layout="training", **kw):
+    return Pi0FastModel(policy, layout=layout, state_q01=stats[0], state_q99=stats[1], **kw)
 
 
 def steering(fast_tok, seed=0):
@@ -177,14 +177,20 @@ def test_bfloat16_loads_strictly_and_decodes_valid_chunks(tiny_ckpt, state_stats
 
 
 def test_openpi_layout_equals_a_training_forward_without_the_second_bos(tiny_policy, state_stats, fast_tok, grammar):
-    """openpi's layout: no BOS before `Action:`; the prompt's last position predicts `Action`."""
-    m = model(tiny_policy, state_stats, "openpi")
-    assert m.vocab.start_ids == ()
+    """openpi's layout: no BOS before `Action:`; the prompt's last position predicts `Action`. With
+    contiguous positions (position_skip=0) it is the training forward of that block; openpi's own
+    sampler skips one position after the prefill (the default), which changes every later logit."""
+    m = model(tiny_policy, state_stats, "openpi", position_skip=0)
+    assert m.vocab.start_ids == () and model(tiny_policy, state_stats, "openpi").position_skip == 1
     obs = make_obs(8)
     r = decode(m, obs, steering(fast_tok, 8), b=1, w=2, max_len=60, constraint=grammar, keep_logits=True)
     block = [*r.prefix_ids, *r.text_ids]
     ref = m.teacher_forced_logits(obs, block)  # row j predicts block[j+1]
     torch.testing.assert_close(torch.stack(r.logits[1:]), ref[: len(block) - 1], atol=TOL, rtol=0)
+    skip = model(tiny_policy, state_stats, "openpi")
+    (s0, first0), (s1, first1) = m.prefill(obs), skip.prefill(obs)
+    torch.testing.assert_close(first1, first0, atol=0, rtol=0)  # the prefill is the same
+    assert (skip.extend(s1, block[:6]) - m.extend(s0, block[:6])).abs().max() > 1e-3  # the decoded positions are not
 
 
 def test_prompt_follows_openpi_and_the_state_normalisation(tiny_policy):

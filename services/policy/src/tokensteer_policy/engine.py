@@ -24,6 +24,7 @@ from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from .steering import TokenCoefficients
 from .policy_dir import LEROBOT_NORMALIZER_GLOB, PolicyDir, lerobot_normalizer_files, read_arch, stats_file as stats_path
 from .settings import EMBEDDED_EXECUTE_STEPS, PolicySettings
+from .source import read_source
 from .tiny import build_tiny_checkpoint
 
 log = logging.getLogger(__name__)
@@ -161,9 +162,16 @@ class PolicyEngine:
         state_mode = _MODES.get(mapping.get("STATE", ""), "identity")
         if state_mode != "identity" and not all(k in state for k in {"quantile": ("q01", "q99"), "mean_std": ("mean", "std")}[state_mode]):
             raise CheckpointError(f"{state_mode} state normalisation needs observation.state stats")
-        clip = s.state_clip if s.state_clip is not None else read_arch(ckpt_dir) is not None
+        source = read_source(ckpt_dir)
+        layout = s.layout or (source.layout if source is not None else "training")
+        skip = s.position_skip if s.position_skip is not None else (
+            source.position_skip if source is not None and layout == source.layout else None)
+        if source is not None and source.standin_tokenizers:
+            log.warning("%s is served with stand-in tokenizers (tests only): real weights need the real ones", ckpt_dir)
+        # this project's own small models were trained on clipped state bins; openpi and LeRobot do not clip
+        clip = s.state_clip if s.state_clip is not None else (read_arch(ckpt_dir) is not None and source is None)
         model = Pi0FastModel(
-            policy, layout=s.layout, cameras=s.cameras, state_clip=clip,
+            policy, layout=layout, cameras=s.cameras, state_clip=clip, position_skip=skip,
             state_q01=state.get("q01") if state_mode == "quantile" else None,
             state_q99=state.get("q99") if state_mode == "quantile" else None,
             state_mean=state.get("mean") if state_mode == "mean_std" else None,

@@ -9,7 +9,9 @@ Token layouts (`layout`): where the BOS that opens the action block goes.
   block `[BOS, Action, :, FAST..., |, EOS]`; BOS is fed causally after the prefill.
 - `lerobot`: LeRobot 0.6.1's `sample_actions_fast_kv_cache` — BOS appended to the prompt,
   inside the bidirectional block (reproduces its decode bit for bit).
-- `openpi`: openpi's π0-FAST — BOS opens the prompt, no BOS before `Action:`.
+- `openpi`: openpi's π0-FAST — BOS opens the prompt, no BOS before `Action:`; its prompt cleaning
+  (lower-cased, stripped, `_` -> space); and, by default, openpi's sampler's positions: decoded
+  token s sits at `prefill_len + s + 1`, one slot after the prefill (openpi #705; `position_skip`).
 """
 
 from __future__ import annotations
@@ -122,12 +124,17 @@ class Pi0FastModel:
     def __init__(self, policy: Any, *, layout: Layout = "training", cameras: Sequence[CameraSlot] | None = None,
                  state_q01: np.ndarray | None = None, state_q99: np.ndarray | None = None,
                  state_mean: np.ndarray | None = None, state_std: np.ndarray | None = None,
-                 state_clip: bool = True) -> None:
+                 state_clip: bool = True, position_skip: int | None = None) -> None:
         if layout not in ("training", "lerobot", "openpi"):
             raise ValueError(f"layout must be training, lerobot or openpi, got {layout!r}")
+        if position_skip is not None and position_skip < 0:
+            raise ValueError(f"position_skip must be >= 0, got {position_skip}")
         self.policy = policy
         self.core = policy.model
         self.layout = layout
+        self.position_skip = (1 if layout == "openpi" else 0) if position_skip is None else int(position_skip)
+        """Positions left unused between the prefill and the first token fed after it (openpi's
+        sampler: 1, so its decoded token s sits at `prefill_len + s + 1`; training and LeRobot: 0)."""
         self.tokenizer = policy._paligemma_tokenizer  # noqa: SLF001
         self.image_keys = list(policy.config.image_features)
         if cameras is None:
@@ -171,7 +178,9 @@ class Pi0FastModel:
         if self.state_clip:
             s = np.clip(s, -1, 1)
         bins = np.digitize(s, bins=np.linspace(-1, 1, 256 + 1)[:-1]) - 1
-        text = instruction.lower().strip().replace("_", " ").replace("\n", " ")
+        text = instruction.lower().strip().replace("_", " ")
+        if self.layout != "openpi":  # openpi's FASTTokenizer keeps newlines; LeRobot's processor does not
+            text = text.replace("\n", " ")
         return f"Task: {text}, State: {' '.join(map(str, bins.tolist()))};\n"
 
     def _state_normalizer(self, size: int) -> Normalizer | None:
@@ -243,11 +252,11 @@ class Pi0FastModel:
             emb = emb.to(dtype=torch.bfloat16)
         past = state.pad
         state.pad = torch.cat([past, torch.ones((1, n), dtype=torch.bool, device=self.device)], dim=1)
-        if n == 1:  # exactly LeRobot's decode step
-            position_ids = (torch.sum(state.pad, dim=1, keepdim=True) - 1).long()
+        if n == 1:  # exactly LeRobot's decode step (+ the position skip)
+            position_ids = (torch.sum(state.pad, dim=1, keepdim=True) - 1 + self.position_skip).long()
             mask = prepare_attention_masks_4d(state.pad.unsqueeze(1), dtype=emb.dtype)
         else:
-            start = torch.sum(past, dim=1, keepdim=True)
+            start = torch.sum(past, dim=1, keepdim=True) + self.position_skip
             position_ids = (start + torch.arange(n, device=self.device)[None]).long()
             causal = torch.tril(torch.ones((n, n), dtype=torch.bool, device=self.device))
             mask2d = torch.cat([past[:, None, :].expand(1, n, past.shape[1]), causal[None]], dim=2)

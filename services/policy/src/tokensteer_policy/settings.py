@@ -43,8 +43,13 @@ class PolicySettings(ServiceSettings):
     device: str = "auto"
     """`auto` (CUDA if present, else CPU), `cpu`, `cuda`, `cuda:1`."""
     dtype: Literal["float32", "bfloat16"] = "float32"
-    layout: Literal["training", "lerobot", "openpi"] = "training"
-    """Where BOS goes (see docs/policy.md); `lerobot` reproduces LeRobot 0.6.1's decode exactly."""
+    layout: Literal["training", "lerobot", "openpi"] | None = None
+    """Where BOS goes and which prompt and positions are used (see docs/policy.md); `lerobot`
+    reproduces LeRobot 0.6.1's decode exactly, `openpi` openpi's π0-FAST sampler. Default: the
+    checkpoint's own (`openpi` for one `tokensteer convert openpi` wrote, else `training`)."""
+    position_skip: int | None = Field(default=None, ge=0, le=8)
+    """Positions left unused between the prefill and the first decoded token. Default: 1 with the
+    openpi layout (openpi's sampler puts decoded token s at prefill_len + s + 1, openpi #705), else 0."""
     constrained: bool = True
     """Grammar-constrained FAST decoding (every chunk decodes to exactly H x D)."""
     sampling: Literal["greedy", "sample"] = "greedy"

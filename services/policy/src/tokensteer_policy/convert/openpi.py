@@ -104,11 +104,11 @@ def convert_openpi(src: str | Path, dst: str | Path, *, text_tokenizer: str | Pa
     instead (tests and the fixture only). `dtype`: the safetensors dtype (float32 or bfloat16).
     `verify_load`: finish with a strict load of the written file (memory-mapped)."""
     t0 = time.perf_counter()
+    if str(src).startswith(("gs://", "gs:/")):  # Path("gs://x") prints as gs:/x
+        raise ConversionError("copy the checkpoint to local disk first (gsutil -m cp -r gs://... DIR), then convert DIR")
     src, dst = Path(src), Path(dst)
     if dtype not in ("float32", "bfloat16"):
         raise ConversionError(f"dtype must be float32 or bfloat16, got {dtype!r}")
-    if str(src).startswith("gs://"):
-        raise ConversionError("copy the checkpoint to local disk first (gsutil -m cp -r gs://... DIR), then convert DIR")
     if not (src / "params").is_dir():
         raise ConversionError(f"{src} has no params/ directory (expected openpi's checkpoint: params/ and assets/)")
     if standin_tokenizers and (text_tokenizer or fast_tokenizer):
