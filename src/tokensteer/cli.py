@@ -24,6 +24,20 @@ if TYPE_CHECKING:
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Token Steering: steer a pi0-FAST policy with your intent.")
 
 
+def _policy_setup(policy: Optional[Path]):
+    """The policy service's setup for `--policy DIR` (None: the deployment's default model)."""
+    from tokensteer_policy.policy_dir import PolicyDir, PolicyDirError
+
+    from .client import PolicySetup
+
+    if policy is None:
+        return PolicySetup()
+    try:
+        return PolicySetup(policy=PolicyDir(policy))
+    except PolicyDirError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+
 def _state_file() -> Path:
     return state_dir() / "up.json"
 
@@ -46,11 +60,12 @@ def up(
     timeout: Annotated[Optional[float], typer.Option(help="Seconds to wait for every service to be alive (default: $TOKENSTEER_STARTUP_TIMEOUT_S, else 300).")] = None,
     keyboard: Annotated[bool, typer.Option(help="Steer from this terminal: the intent service runs the keyboard plugin here.")] = False,
     secure: Annotated[bool, typer.Option(help="Secured profile: TLS, a login per service, deny-by-default ACL (docs/security.md).")] = False,
+    policy: Annotated[Optional[Path], typer.Option(help="Policy directory to serve (checkpoint/, text_tokenizer/, fast_tokenizer/; e.g. one `tokensteer convert openpi` wrote); default: the embedded policy.")] = None,
 ) -> None:
     """Start every service as a local process and supervise them until Ctrl-C or `tokensteer down`."""
     from .client import DeploymentSettings, IntentSetup, service_definitions
 
-    settings = DeploymentSettings(intent=IntentSetup(plugins=("keyboard",) if keyboard else None),
+    settings = DeploymentSettings(intent=IntentSetup(plugins=("keyboard",) if keyboard else None), policy=_policy_setup(policy),
                                   only=tuple(s.strip() for s in only.split(",") if s.strip()) if only else None)
     try:
         definitions = service_definitions(settings)
@@ -411,12 +426,13 @@ def demo(
     execute: Annotated[Optional[int], typer.Option(help="Actions of each chunk executed before the next query (default: the policy's own; embedded: 4).")] = None,
     out: Annotated[Path, typer.Option(help="Where the summary, plot and video go.")] = Path("runs/demo"),
     fast: Annotated[bool, typer.Option(help="Run the sim as fast as possible instead of at 15 Hz wall clock.")] = False,
+    policy: Annotated[Optional[Path], typer.Option(help="Policy directory to serve (e.g. one `tokensteer convert openpi` wrote); default: the embedded policy.")] = None,
 ) -> None:
     """Bring every service up, run one steered block_bowl episode, and report what happened."""
     from .demo import DemoOptions, run_demo
 
     options = DemoOptions(direction=direction, seed=seed, magnitude=magnitude, window_width=window_width, window_start=window_start,
-                          max_steps=max_steps, execute_steps=execute, out_dir=out, real_time=not fast)
+                          max_steps=max_steps, execute_steps=execute, out_dir=out, real_time=not fast, policy=policy)
     summary = run_demo(options, report=lambda line: typer.echo(f"[demo] {line}"))
     typer.echo(json.dumps(summary, indent=2))
 
@@ -471,3 +487,33 @@ def experiment(
         raise typer.Exit(1) from None
     typer.echo(json.dumps(summary, indent=2))
 
+
+convert_app = typer.Typer(no_args_is_help=True, help="Convert other frameworks' π0-FAST checkpoints into a policy directory.")
+app.add_typer(convert_app, name="convert")
+
+
+@convert_app.command("openpi")
+def convert_openpi_cmd(
+    src: Annotated[Path, typer.Argument(help="openpi checkpoint directory on local disk (holding params/ and assets/), e.g. a copy of gs://openpi-assets/checkpoints/pi0_fast_droid.")],
+    dst: Annotated[Path, typer.Argument(help="New policy directory to write (checkpoint/, and the tokenizer directories when given).")],
+    text_tokenizer: Annotated[Optional[Path], typer.Option(help="PaliGemma's text tokenizer directory (google/paligemma-3b-pt-224's tokenizer files) to place beside the checkpoint.")] = None,
+    fast_tokenizer: Annotated[Optional[Path], typer.Option(help="The FAST processor directory (physical-intelligence/fast) to place beside the checkpoint.")] = None,
+    standin_tokenizers: Annotated[bool, typer.Option(help="Build this project's stand-in tokenizers instead (byte-level text ids as in the openpi test fixture): for tests, never for real weights.")] = False,
+    dtype: Annotated[str, typer.Option(help="Weights dtype in model.safetensors: float32 or bfloat16.")] = "float32",
+    asset_id: Annotated[Optional[str], typer.Option(help="Which assets/<asset_id>/norm_stats.json (default: the only one).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace DST if it exists.")] = False,
+    verify_load: Annotated[bool, typer.Option(help="Finish with a strict load of the written weights.")] = True,
+) -> None:
+    """Convert an openpi π0-FAST checkpoint (JAX/orbax, e.g. pi0_fast_droid) into a policy directory
+    that `TOKENSTEER_BACKEND=checkpoint TOKENSTEER_POLICY_DIR=DST` serves, in openpi's decode layout."""
+    from tokensteer_policy.convert import ConversionError, convert_openpi
+
+    try:
+        result = convert_openpi(src, dst, text_tokenizer=text_tokenizer, fast_tokenizer=fast_tokenizer,
+                                standin_tokenizers=standin_tokenizers, dtype=dtype, asset_id=asset_id,
+                                overwrite=overwrite, verify_load=verify_load,
+                                report=lambda line: typer.echo(f"[convert] {line}", err=True))
+    except ConversionError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result.summary(), indent=2))

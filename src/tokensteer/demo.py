@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 
+from tokensteer_policy.policy_dir import PolicyDir
 from tokensteer_proto.messages import EpisodeEvent
 
 from .client import Deployment, DeploymentSettings, EpisodeWatch, IntentSetup, PolicySetup, SimSetup
@@ -43,6 +44,8 @@ class DemoOptions:
     the spec says the policy was trained at."""
     out_dir: Path = Path("runs/demo")
     real_time: bool = True
+    policy: Path | None = None
+    """Policy directory to serve (e.g. one `tokensteer convert openpi` wrote); None: the embedded policy."""
 
 
 def demo_settings(options: DemoOptions, policy: PolicySetup | None = None, sim: SimSetup | None = None) -> DeploymentSettings:
@@ -158,7 +161,8 @@ def run_demo(options: DemoOptions, report: Callable[[str], None] = print) -> dic
     if options.direction not in DIRECTIONS:
         raise ValueError(f"direction must be one of {tuple(DIRECTIONS)}")
     options.out_dir.mkdir(parents=True, exist_ok=True)
-    dep = Deployment(demo_settings(options), report=report, sender="demo")
+    setup = None if options.policy is None else PolicySetup(policy=PolicyDir(options.policy))
+    dep = Deployment(demo_settings(options, policy=setup), report=report, sender="demo")
     report(f"policy: {dep.model}")
     with dep:
         result = watch_episode(dep, options, report)
