@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
 
 
@@ -23,7 +21,7 @@ def tiny_policy(tiny_ckpt):
 
 @pytest.fixture(scope="session")
 def state_stats(tiny_ckpt):
-    st = json.loads((tiny_ckpt.root / "stats.json").read_text())["observation.state"]
+    st = tiny_ckpt.policy_dir.read_stats()["observation.state"]
     return st["q01"], st["q99"]
 
 

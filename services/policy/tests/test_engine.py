@@ -10,6 +10,7 @@ import pytest
 from tokensteer_policy.engine import PolicyEngine, read_stats
 from tokensteer_policy.settings import PolicySettings
 from tokensteer_policy.testing import constant_chunk, make_obs
+from tokensteer_policy.policy_dir import stats_file
 from tokensteer_proto import fast
 from tokensteer_proto.errors import SpecMismatchError
 from tokensteer_proto.messages import PolicySpec
@@ -69,7 +70,7 @@ def test_stats_from_lerobot_processor_files(tiny_ckpt, tmp_path):
     ref = read_stats(tiny_ckpt.root)
     copy = tmp_path / "ckpt"
     shutil.copytree(tiny_ckpt.root, copy)
-    (copy / "stats.json").unlink()
+    stats_file(copy).unlink()  # LeRobot's normaliser files are left
     got = read_stats(copy)
     for feature in ("action", "observation.state"):
         for k in ("q01", "q99"):

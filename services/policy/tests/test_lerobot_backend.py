@@ -13,6 +13,7 @@ from tokensteer_policy.decoder import Sampling, decode
 from tokensteer_policy.grammar import FastGrammar
 from tokensteer_policy.lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from tokensteer_policy.testing import constant_chunk, make_obs
+from tokensteer_policy.policy_dir import weights_file
 from tokensteer_proto.messages import NormStats
 from tokensteer_proto.normalize import Normalizer
 
@@ -134,17 +135,18 @@ def test_strict_loading(tiny_ckpt, tmp_path):
 
     bad = tmp_path / "bad"
     shutil.copytree(tiny_ckpt.root, bad)
-    sd = load_file(bad / "model.safetensors")
+    weights = weights_file(bad)
+    sd = load_file(weights)
     key = next(k for k in sd if "layers.0.mlp" in k)
-    save_file({k: v for k, v in sd.items() if k != key}, bad / "model.safetensors")
+    save_file({k: v for k, v in sd.items() if k != key}, weights)
     with pytest.raises(CheckpointError, match="missing"):
         load_policy(bad, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu")
     sd[key] = torch.zeros(3, 3)
-    save_file(sd, bad / "model.safetensors")
+    save_file(sd, weights)
     with pytest.raises(CheckpointError):
         load_policy(bad, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu")
-    (bad / "model.safetensors").unlink()
-    with pytest.raises(CheckpointError, match="model.safetensors"):
+    weights.unlink()
+    with pytest.raises(CheckpointError, match=weights.name):
         load_policy(bad, tiny_ckpt.text_tokenizer, tiny_ckpt.fast_tokenizer, device="cpu")
 
 

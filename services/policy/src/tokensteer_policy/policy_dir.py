@@ -111,7 +111,7 @@ class PolicyDir:
         for path, is_dir in ((self.checkpoint, True), (self.config, False), (self.weights, False),
                              (self.text_tokenizer, True), (self.fast_tokenizer, True)):
             if not (path.is_dir() if is_dir else path.is_file()):
-                raise PolicyDirError(f"{self.root} is not a policy directory: no {path.relative_to(self.root)} "
+                raise PolicyDirError(f"{self.root} is not a policy directory: no {path.relative_to(self.root)}{'/' if is_dir else ''} "
                                      f"(want {CHECKPOINT_DIR}/, {TEXT_TOKENIZER_DIR}/, {FAST_TOKENIZER_DIR}/, "
                                      "as `tokensteer train` writes best/)")
         return self
