@@ -52,3 +52,21 @@ def converted_openpi(openpi_fixture, tmp_path_factory):
     from tokensteer_policy.convert import convert_openpi
 
     return convert_openpi(openpi_fixture, tmp_path_factory.mktemp("openpi") / "policy", standin_tokenizers=True)
+
+
+@pytest.fixture(scope="session")
+def codec(tiny_policy):
+    """The tiny policy's FAST codec (10 x 8 chunks, identity-like quantile stats)."""
+    import numpy as np
+
+    from tokensteer_policy.action_codec import ActionCodec
+    from tokensteer_proto.messages import NormStats
+    from tokensteer_proto.normalize import Normalizer
+
+    norm = Normalizer("quantile", NormStats(q01=np.full(8, -1.0), q99=np.full(8, 1.0)), 8)
+    return ActionCodec(tiny_policy.action_tokenizer, 10, 8, norm)
+
+
+@pytest.fixture(scope="session")
+def grammar(codec):
+    return codec.grammar()

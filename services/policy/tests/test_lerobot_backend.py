@@ -8,27 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from tokensteer_policy.action_codec import ActionCodec
 from tokensteer_policy.decoder import Sampling, decode
 from tokensteer_policy.grammar import FastGrammar
 from tokensteer_policy.lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from tokensteer_policy.testing import constant_chunk, make_obs
 from tokensteer_policy.policy_dir import weights_file
-from tokensteer_proto.messages import NormStats
-from tokensteer_proto.normalize import Normalizer
 
 TOL = 1e-4
-
-
-@pytest.fixture(scope="module")
-def codec(tiny_policy):
-    norm = Normalizer("quantile", NormStats(q01=np.full(8, -1.0), q99=np.full(8, 1.0)), 8)
-    return ActionCodec(tiny_policy.action_tokenizer, 10, 8, norm)
-
-
-@pytest.fixture(scope="module")
-def grammar(codec):
-    return codec.grammar()
 
 
 def model(policy, stats, layout="training", **kw):

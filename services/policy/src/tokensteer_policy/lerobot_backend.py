@@ -27,6 +27,7 @@ from tokensteer_proto.messages import NormStats
 from tokensteer_proto.normalize import Normalizer
 from tokensteer_proto.robot import state_vector
 
+from .lerobot_batch import BatchedPasses
 from .model import Vocab
 from .policy_dir import CONFIG_FILE, WEIGHTS_FILE, read_arch, weights_file
 from .tiny import SKIP_TOKENS, architecture
@@ -118,8 +119,8 @@ def verify_weights(policy: Any, weights: Path) -> None:
             raise CheckpointError(f"weight {k} differs from the checkpoint: loading silently failed")
 
 
-class Pi0FastModel:
-    """`ActionTokenModel` over a loaded `PI0FastPolicy`."""
+class Pi0FastModel(BatchedPasses):
+    """`ActionTokenModel` (and `BatchedActionTokenModel`, `lerobot_batch.py`) over a loaded `PI0FastPolicy`."""
 
     def __init__(self, policy: Any, *, layout: Layout = "training", cameras: Sequence[CameraSlot] | None = None,
                  state_q01: np.ndarray | None = None, state_q99: np.ndarray | None = None,

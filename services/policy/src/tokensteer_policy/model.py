@@ -74,3 +74,31 @@ class ActionTokenModel(Protocol):
         themselves). Returns logits `[len(token_ids), V]`: row j predicts the token after
         `token_ids[j]`, so the last row predicts the next token."""
         ...
+
+
+class BatchedActionTokenModel(ActionTokenModel, Protocol):
+    """An `ActionTokenModel` that also runs many decodes' passes at once (`batch.py`). A batched
+    state holds B rows; row i's logits must equal those the single-row calls give (float tolerance)."""
+
+    def prefill_batch(self, observations: Sequence[Any]) -> tuple[Any, torch.Tensor]:
+        """Encode B observations in one pass. Returns the batched state and the logits `[B, V]` at
+        each row's last prefill position."""
+        ...
+
+    def extend_batch(self, state: Any, runs: Sequence[Sequence[int]]) -> list[torch.Tensor]:
+        """Append `runs[i]` (any length, empty included) to row i, all rows in ONE pass. Returns
+        `[len(runs[i]), V]` per row, as `extend` would for that row alone."""
+        ...
+
+    def select(self, state: Any, rows: Sequence[int]) -> Any:
+        """The state of `rows` only, in that order (finished rows leave the batch)."""
+        ...
+
+    def concat(self, first: Any, second: Any) -> Any:
+        """One state holding the rows of `first`, then those of `second` (rows join a running batch)."""
+        ...
+
+    def row(self, state: Any, i: int) -> Any:
+        """Row i as a single-row state that `extend` accepts (it may share memory with `state`, which
+        the batch never changes in place)."""
+        ...

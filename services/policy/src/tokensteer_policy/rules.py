@@ -135,7 +135,10 @@ class Rule:
         return None
 
     def apply(self, a: int, cand: Candidates) -> None:
-        """Shape or decide the candidates at `a` (the model's logits are in `cand`)."""
+        """Shape or decide the candidates at `a` (the model's logits are in `cand`). In a batched
+        decode the chain may be asked again for the same position once the model's pass has run
+        (reading `cand.logits` there raises `decoder.Pending` until it has): change the rule's own
+        state only after reading the logits, or in `accept`."""
 
     def accept(self, a: int, token: int) -> None:
         """Position `a` got `token` (a model id)."""
