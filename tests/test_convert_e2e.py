@@ -21,7 +21,7 @@ import pytest
 from tokensteer_proto.settings import startup_timeout_s
 
 pytest.importorskip("tokensteer_policy")
-pytestmark = pytest.mark.timeout(startup_timeout_s() + 900)
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(startup_timeout_s() + 900)]
 
 FIXTURE = Path(os.environ.get("TOKENSTEER_OPENPI_FIXTURE") or
                Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "openpi_pi0fast_tiny")
