@@ -68,6 +68,7 @@ class ConversionReport:
     tokenizers: dict[str, str] = field(default_factory=dict)
 
     def summary(self) -> dict:
+        """The report as JSON-ready values (what `tokensteer convert openpi` prints)."""
         out = asdict(self)
         out["dst"], out["checkpoint"] = str(self.dst), str(self.checkpoint)
         return out

@@ -99,9 +99,11 @@ class OrbaxTree:
         return ts.open(spec, read=True, context=self._context).result()
 
     def names(self) -> list[str]:
+        """Every leaf name, sorted."""
         return sorted(self.leaves)
 
     def shape(self, name: str) -> tuple[int, ...]:
+        """The on-disk shape of leaf `name` (metadata only)."""
         return self._leaf(name).shape
 
     def _leaf(self, name: str) -> Leaf:
