@@ -10,7 +10,8 @@ RUN uv sync --frozen --no-dev --package tokensteer-kinematics
 
 FROM base AS intent
 RUN uv sync --frozen --no-dev --package tokensteer-intent \
-    --package tokensteer-plugin-keyboard --package tokensteer-plugin-neural-replay --package tokensteer-plugin-scripted
+    --package tokensteer-plugin-keyboard --package tokensteer-plugin-neural-replay --package tokensteer-plugin-scripted \
+    --package tokensteer-plugin-lsl
 
 FROM base AS policy
 RUN uv sync --frozen --no-dev --package tokensteer-policy

@@ -123,3 +123,52 @@ def test_loopback_config_names_its_session(tmp_path):
         assert line in text
     with pytest.raises(ValueError):
         write_config("a\n[lab]", tmp_path / "x.cfg")
+
+
+def test_a_stale_backlog_before_fresh_samples_is_dropped_without_stopping_the_steering():
+    conv = converter({})
+    run(conv, [[1, 0, 0, 1, 1, 0]], [49.95])
+    out = run(conv, [[1, 0, 0, 1, 1, 0]] * 3, [49.0, 49.1, 49.97])  # a backlog after a stall, then now
+    assert out[0] == ("refused", "timestamp stale")
+    assert [o.kind for o in out[1:]] == ["continuous"] and conv.steering
+
+
+def test_whatever_the_stream_does_the_stamps_yielded_never_go_back():
+    """Property: sound, unsound, stale and future samples in any chunking give stamps that the
+    intent service accepts (never before the previous one), releases included."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    row = st.sampled_from([[1, 0, 0, 1, 1, 0], [np.nan, 0, 0, 1, 1, 0], [1, 0, 0, 0, 1, 0], [1, 0, 0, 1, 2, 0]])
+    ts = st.floats(48.0, 50.5)
+    chunks = st.lists(st.lists(st.tuples(row, ts), min_size=1, max_size=6), max_size=8)
+
+    @settings(max_examples=80, deadline=None)
+    @given(chunks, st.lists(st.booleans(), max_size=8))
+    def check(items, stalls):
+        conv = converter({"gate": "go", "confidence": "p"})
+        last = float("-inf")
+        for k, chunk in enumerate(items):
+            rows, stamps = [r for r, _ in chunk], sorted(t for _, t in chunk)
+            out = [o for o in run(conv, rows, stamps) if not isinstance(o, tuple)]
+            if k < len(stalls) and stalls[k]:
+                out += [o for o in conv.release("stream stalled") if not isinstance(o, tuple)]
+            for o in out:
+                assert o.source_stamp >= last
+                last = o.source_stamp
+
+    check()
+
+
+@pytest.mark.parametrize("rate,expected", [(100.0, 2), (0.0, 20)])
+def test_a_fast_stream_is_averaged_into_bins_of_max_rate(rate, expected):
+    conv = converter({"max_rate_hz": rate, "confidence": "p"})
+    ts = 49.9 + 0.0005 + np.arange(20) * 0.001  # 20 samples at 1 kHz: two 10 ms bins
+    rows = [[0.1 * k, 0, 0, 1, 0.5 + 0.01 * k, 0] for k in range(20)]
+    out = run(conv, rows, ts)
+    assert len(out) == expected and all(o.kind == "continuous" for o in out)
+    if rate:
+        assert out[0].velocity[0] == pytest.approx(np.mean([0.1 * k for k in range(10)]))
+        assert out[0].confidence == pytest.approx(np.mean([0.5 + 0.01 * k for k in range(10)]))
+        assert out[1].source_stamp == pytest.approx(ts[-1] + 950.0)  # stamped with its newest sample
+    assert conv.counts["accepted"] == 20 and conv.counts["sent"] == expected

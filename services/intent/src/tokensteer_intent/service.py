@@ -103,6 +103,7 @@ class IntentService(Service):
         self._threads: dict[str, threading.Thread] = {}
         self._views: dict[str, list[_InboxView]] = {}
         self._health_pending = True
+        self._stale_run = False
 
     # ----- lifecycle ------------------------------------------------------------------------
     def setup(self) -> None:
@@ -180,7 +181,9 @@ class IntentService(Service):
 
     # ----- service thread -------------------------------------------------------------------
     def poll(self) -> None:
-        while True:
+        """Handle the samples queued now, not those plugins add meanwhile: a fast source that keeps
+        the queue full must not keep the loop from its heartbeat, timeouts and queries."""
+        for _ in range(self._queue.qsize()):
             try:
                 name, obj, received = self._queue.get_nowait()
             except queue.Empty:
@@ -229,6 +232,16 @@ class IntentService(Service):
             exc = obj.error
             self._plugin_failed(PluginError(name, f"samples() raised {type(exc).__name__}: {exc}"), exc)
             return
+        if getattr(obj, "kind", None) != "release" and self.clock.now() - received > self.settings.filter.timeout_s:
+            # waited in the queue past the release timeout (a source faster than this service can
+            # filter): what the user wanted then must not steer now; a release always counts
+            self.count("stale_samples")
+            if not self._stale_run:
+                self.log.warning("samples waited too long to steer", extra={
+                    "plugin": name, "waited_s": round(self.clock.now() - received, 3)})
+            self._stale_run = True
+            return
+        self._stale_run = False
         try:
             raw = self._validator.check(obj, name, self._make_raw)
         except IntentError as exc:
