@@ -15,7 +15,7 @@ import pytest
 from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DirectionIntent
-from tokensteer_proto.testing import service_env, wait_alive
+from tokensteer_proto.testing import service_env, wait_alive, wait_heard
 
 pytest.importorskip("tokensteer_plugin_keyboard")
 pytestmark = [pytest.mark.e2e, pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")]
@@ -50,7 +50,7 @@ sleep 30
     tmux("new-session", "-d", "-s", "kb", "-x", "100", "-y", "30", f"sh {script}")
     try:
         wait_alive(client, keys.alive("intent"), 60)
-        time.sleep(0.5)
+        wait_heard(client, keys, "intent")  # its messages reach this session's subscription
 
         def held(key: str, presses: int) -> None:  # a held key: first press, then auto-repeat
             for _ in range(presses):
