@@ -517,3 +517,8 @@ def convert_openpi_cmd(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(json.dumps(result.summary(), indent=2))
+
+
+from .bci.cli import register as _register_bci  # noqa: E402
+
+_register_bci(app)  # bci-neural, bci-decoder, bci-demo

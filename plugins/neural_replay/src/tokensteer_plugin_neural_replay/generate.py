@@ -46,8 +46,10 @@ class GeneratorSettings:
     directions: tuple[str, ...] = tuple(DIRS)
 
 
-def _intended(rng: np.random.Generator, s: GeneratorSettings, segments: list[tuple[str, float]]) -> tuple[np.ndarray, np.ndarray]:
-    """Intended velocity (N, 3) and label per bin, for a list of (label, duration) segments."""
+def intended_velocity(rng: np.random.Generator, s: GeneratorSettings,
+                      segments: list[tuple[str | np.ndarray, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Intended velocity (N, 3) and label per bin of `s.bin_s`, for (label, duration) segments: a
+    label is `rest`, a direction name, or a unit 3-vector (a reach along it, labelled `reach`)."""
     vel, labels = [], []
     wob = np.zeros(3)
     alpha = np.exp(-s.bin_s / 0.3)
@@ -55,24 +57,39 @@ def _intended(rng: np.random.Generator, s: GeneratorSettings, segments: list[tup
         n = max(1, int(round(duration / s.bin_s)))
         for k in range(n):
             wob = alpha * wob + np.sqrt(1 - alpha**2) * rng.normal(0.0, s.wobble, 3)
-            if label == "rest":
+            if isinstance(label, str) and label == "rest":
                 vel.append(np.zeros(3))
             else:
                 t, left = k * s.bin_s, (n - k) * s.bin_s
                 envelope = min(1.0, t / s.ramp_s, left / s.ramp_s)
                 envelope = envelope * envelope * (3 - 2 * envelope)  # smoothstep
                 # target-directed: the target lies ahead along the direction; aim = unit + wobble
-                aim = np.asarray(DIRS[label]) + wob
+                aim = (np.asarray(DIRS[label]) if isinstance(label, str) else np.asarray(label, dtype=float)) + wob
                 vel.append(s.speed * envelope * aim / np.linalg.norm(aim))
-            labels.append(label)
+            labels.append(label if isinstance(label, str) else "reach")
     return np.array(vel), np.array(labels)
+
+
+def make_tuning(rng: np.random.Generator, s: GeneratorSettings) -> dict[str, np.ndarray]:
+    """A cosine-tuned population: baseline and depth (Hz) and a unit preferred direction per neuron."""
+    tuning = {
+        "baseline": rng.uniform(*s.baseline_hz, s.n_neurons),
+        "depth": rng.uniform(*s.depth_hz, s.n_neurons),
+    }
+    pd = rng.normal(size=(s.n_neurons, 3))
+    tuning["pd"] = pd / np.linalg.norm(pd, axis=1, keepdims=True)
+    return tuning
+
+
+def firing_rate(tuning: dict[str, np.ndarray], v: np.ndarray, drift: np.ndarray | float = 0.0) -> np.ndarray:
+    """rate_i = baseline_i + drift_i + depth_i * (pd_i . v), in Hz, never negative (v: (..., 3))."""
+    return np.clip(tuning["baseline"] + drift + (v @ tuning["pd"].T) * tuning["depth"], 0.0, None)
 
 
 def _spikes(rng: np.random.Generator, s: GeneratorSettings, v: np.ndarray, tuning: dict) -> np.ndarray:
     n = len(v)
     drift = np.cumsum(rng.normal(0.0, s.drift_hz_per_s * np.sqrt(s.bin_s), (n, s.n_neurons)), axis=0)
-    rate = tuning["baseline"] + drift + (v @ tuning["pd"].T) * tuning["depth"]
-    return rng.poisson(np.clip(rate, 0.0, None) * s.bin_s).astype(np.float64)
+    return rng.poisson(firing_rate(tuning, v, drift) * s.bin_s).astype(np.float64)
 
 
 def fit_decoder(v: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
@@ -87,17 +104,26 @@ def fit_decoder(v: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
     return {"A": A, "W": W, "H": H, "Q": Q, "mu": mu}
 
 
+class KalmanDecoder:
+    """The fitted Kalman decoder (filterpy), one bin of counts at a time (online, as a lab runs it)."""
+
+    def __init__(self, params: dict[str, np.ndarray]) -> None:
+        self.mu = params["mu"]
+        self.kf = KalmanFilter(dim_x=3, dim_z=len(self.mu))
+        self.kf.F, self.kf.Q, self.kf.H, self.kf.R = params["A"], params["W"], params["H"], params["Q"]
+        self.kf.x, self.kf.P = np.zeros((3, 1)), np.eye(3) * 0.1
+
+    def step(self, counts: np.ndarray) -> np.ndarray:
+        """The decoded velocity after one bin's counts (the same bin width as the fit's)."""
+        self.kf.predict()
+        self.kf.update((np.asarray(counts, dtype=np.float64) - self.mu).reshape(-1, 1))
+        return self.kf.x[:, 0].copy()
+
+
 def decode(params: dict[str, np.ndarray], y: np.ndarray) -> np.ndarray:
-    """Run the fitted Kalman decoder (filterpy) over binned counts."""
-    kf = KalmanFilter(dim_x=3, dim_z=y.shape[1])
-    kf.F, kf.Q, kf.H, kf.R = params["A"], params["W"], params["H"], params["Q"]
-    kf.x, kf.P = np.zeros((3, 1)), np.eye(3) * 0.1
-    out = np.empty((len(y), 3))
-    for i, counts in enumerate(y - params["mu"]):
-        kf.predict()
-        kf.update(counts.reshape(-1, 1))
-        out[i] = kf.x[:, 0]
-    return out
+    """Run the fitted Kalman decoder over binned counts."""
+    decoder = KalmanDecoder(params)
+    return np.array([decoder.step(counts) for counts in y]).reshape(len(y), 3)
 
 
 def generate(
@@ -113,12 +139,7 @@ def generate(
     """
     s = settings
     rng = np.random.default_rng(s.seed)
-    tuning = {
-        "baseline": rng.uniform(*s.baseline_hz, s.n_neurons),
-        "depth": rng.uniform(*s.depth_hz, s.n_neurons),
-    }
-    pd = rng.normal(size=(s.n_neurons, 3))
-    tuning["pd"] = pd / np.linalg.norm(pd, axis=1, keepdims=True)
+    tuning = make_tuning(rng, s)
     dirs = [d for d in s.directions if dims == 3 or DIRS[d][2] == 0.0]
 
     # calibration: center-out reaches, every direction in turn, short rests
@@ -126,7 +147,7 @@ def generate(
     while sum(d for _, d in cal) < s.calibration_s:
         for d in rng.permutation(dirs):
             cal += [("rest", 1.0), (str(d), 2.0)]
-    v_cal, _ = _intended(rng, s, cal)
+    v_cal, _ = intended_velocity(rng, s, cal)
     y_cal = _spikes(rng, s, v_cal, tuning)
     params = fit_decoder(v_cal, y_cal)
 
@@ -137,7 +158,7 @@ def generate(
     for i in range(n_reaches):
         test += [("rest", float(rests[i])), (dirs[int(rng.integers(len(dirs)))], float(rng.uniform(*s.reach_s)))]
     test.append(("rest", float(rests[-1])))
-    v_test, labels = _intended(rng, s, test)
+    v_test, labels = intended_velocity(rng, s, test)
     decoded = decode(params, _spikes(rng, s, v_test, tuning))
     t = np.arange(len(v_test)) * s.bin_s
     return Recording(t, decoded[:, :dims], "normalized", "base", labels, v_test[:, :dims])
