@@ -24,9 +24,6 @@ from typing import Iterator
 import numpy as np
 
 from .policy_dir import PolicyDir
-# The policy directory's names belong to `PolicyDir` (policy_dir.py); re-exported here only for
-# code written before they moved (new code imports them from policy_dir).
-from .policy_dir import ARCH_FILE, CHECKPOINT_DIR, FAST_TOKENIZER_DIR, STATS_FILE, TEXT_TOKENIZER_DIR  # noqa: F401
 
 SKIP_TOKENS = 128
 """LeRobot's offset of the FAST ids below the top of the text vocabulary (FAST id t is text id
