@@ -17,6 +17,7 @@ from tokensteer_proto.testing import LAG_S, wait_until
 from tokensteer_sim.errors import RenderError
 from tokensteer_sim.service import SimService
 from tokensteer_sim.settings import SimSettings
+from tokensteer_sim.tasks import make_task
 
 from .fakes import FakePolicy, constant_chunk
 
@@ -88,6 +89,28 @@ def test_executes_first_n_of_each_chunk_and_times_out(rig) -> None:
     assert [o.step for o in policy.observations] == [0, 8, 16]  # 8 of each 10-step chunk, then re-query
     moving = [s for s in client.states if s.episode_id == started.episode_id and s.step > 0]
     assert len(moving) == 24 and all(abs(s.joint_velocity[0] - 0.3) < 0.02 for s in moving[2:])
+
+
+def test_each_task_keeps_its_own_step_limit_unless_the_command_sets_one(rig) -> None:
+    """drawer and sponge_swap run 900 steps, the block tasks 600 (`tokensteer eval`'s limits); a
+    command's max_steps overrides the task's."""
+    sim, policy, client = rig
+    for task in ("drawer", "sponge_swap", "block_bowl"):
+        started = client.command(action="start", task=task, seed=0)
+        assert isinstance(started, EpisodeEvent), started
+        assert started.detail["max_steps"] == sim.episode.max_steps == make_task(task).max_steps
+    assert make_task("drawer").max_steps == 900 and make_task("block_bowl").max_steps == 600
+    started = client.command(action="start", task="drawer", seed=0, max_steps=5)
+    assert started.detail["max_steps"] == 5
+    end = client.wait_for("timeout")
+    assert (end.episode_id, end.step) == (started.episode_id, 5)
+
+
+@pytest.mark.parametrize("rig", [(constant_chunk(0.3), {"max_steps": 40})], indirect=True)
+def test_a_deployment_step_limit_overrides_the_tasks_and_a_command_overrides_it(rig) -> None:
+    sim, policy, client = rig
+    assert client.command(action="start", task="drawer", seed=0).detail["max_steps"] == 40
+    assert client.command(action="start", task="drawer", seed=0, max_steps=7).detail["max_steps"] == 7
 
 
 def _alternating():

@@ -188,11 +188,12 @@ class SimService(Service):
         recorder = None
         if self.settings.record:
             recorder = EpisodeRecorder(self.settings.record_root, episode_id, int(robot.CONTROL_HZ), width, height)
-        self.episode = Episode(episode_id, cmd.task, cmd.seed, env.instruction, cmd.max_steps or self.settings.max_steps,
+        limit = cmd.max_steps or self.settings.max_steps or env.task.max_steps  # the command, the deployment, the task
+        self.episode = Episode(episode_id, cmd.task, cmd.seed, env.instruction, limit,
                                self.settings.execute_for(spec), recorder=recorder,
                                next_step_at=time.monotonic() + CONTROL_PERIOD, spec=spec)
         event = self._event("started", {**cmd.detail, **env.task.layout(), "width": width, "height": height,
-                                        "execute_steps": self.episode.execute_steps})
+                                        "execute_steps": self.episode.execute_steps, "max_steps": limit})
         self.publish(self.keys.sim_events, event)
         self._watch.reset()
         self._publish_state(self.episode)

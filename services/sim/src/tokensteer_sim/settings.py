@@ -39,8 +39,10 @@ class SimSettings(ServiceSettings):
     """Lockstep: wall-clock deadline for a chunk (past it the arm holds a step and asks again)."""
     clock_followers: list[str] = Field(default_factory=lambda: ["intent", "kinematics"])
     """Lockstep: services to sync at every step, in pipeline order (an absent one is skipped)."""
-    max_steps: int = Field(default=600, ge=1, le=100_000)
-    """Episode timeout in control steps when the start command does not set one (DROID: 600)."""
+    max_steps: int | None = Field(default=None, ge=1, le=100_000)
+    """Episode timeout in control steps when the start command does not set one; None: each task's
+    own limit (`Task.max_steps`: 600 for the block tasks, 900 for drawer and sponge_swap), the one
+    `tokensteer eval` judges by."""
     record: bool = False
     """Write every episode as a LeRobotDataset under `record_root`."""
     record_root: Path = Path("recordings")
