@@ -62,9 +62,13 @@ def test_block_bowl_expert_picks_the_requested_block() -> None:
     with SimEnv("block_bowl", render=False) as env:
         for direction in ("left", "back"):
             ok, _ = run_expert(env, seed=2, direction=direction)
-            assert ok and env.info()["picked_direction"] == direction
+            info = env.info()
+            assert ok and info["picked_direction"] == info["placed_direction"] == direction
+            assert info["placed"] == info["picked"] == env.task.block_in[direction]
         path = np.array(env.task.ee_path)
         assert path.shape[1] == 3 and len(path) > 10
+        env.reset(3)
+        assert (env.info()["placed"], env.info()["placed_direction"]) == (None, None)  # nothing in the bowl yet
 
 
 def test_pick_path_efficiency_is_measured_from_the_start_to_the_lift() -> None:

@@ -194,8 +194,12 @@ class BlockBowl(_BlockTask):
         return sorted(self.blocks)[int(rng.integers(len(self.blocks)))]
 
     def info(self) -> dict[str, Any]:
+        """The block picked first (grasped and lifted 3 cm: the appendix's SIR) and the block in the
+        bowl now (`placed`: the main text's "picks up and places"), each with its direction."""
         picked = self.picked
-        return {"picked": picked, "picked_direction": self.direction_of.get(picked) if picked else None}
+        placed = next((b for b in sorted(self.blocks) if self.in_bowl(self.physics, b)), None)
+        return {"picked": picked, "picked_direction": self.direction_of.get(picked) if picked else None,
+                "placed": placed, "placed_direction": self.direction_of.get(placed) if placed else None}
 
 
 LANGUAGE_BLOCKS = {
