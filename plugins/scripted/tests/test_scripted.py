@@ -11,7 +11,7 @@ import pytest
 
 from tokensteer_intent.plugin import PluginContext
 from tokensteer_plugin_scripted import ScriptedPlugin
-from tokensteer_plugin_scripted.oracle import OracleSettings, OracleUser
+from tokensteer_plugin_scripted.oracle import OracleSettings, OracleUser, oracle_for
 from tokensteer_plugin_scripted.plugin import event_goal
 from tokensteer_plugin_scripted.script import at, parse, read
 from tokensteer_proto.keys import Keys
@@ -91,6 +91,20 @@ class FakeRobot:
 
     def age(self) -> float:
         return 0.0
+
+
+def test_an_episode_brings_its_own_user():
+    """One simulated person per episode: the episode's detail sets that user's reaction time,
+    error rate, burst and speed over the plugin's defaults; a bad value is refused, named."""
+    base = OracleSettings(reaction_s=0.4, error_rate=0.05)
+    user = oracle_for(base, {"user": "oracle", "reaction_s": 0.7, "error_rate": 0.12, "burst_s": 0.3,
+                             "expected_speed": 0.6, "magnitude": 0.5})
+    assert (user.reaction_s, user.error_rate, user.burst_s, user.expected_speed) == (0.7, 0.12, 0.3, 0.6)
+    assert user.tolerance_m == base.tolerance_m and oracle_for(base, {"user": "oracle"}) is base
+    with pytest.raises(ValueError, match="error_rate"):
+        oracle_for(base, {"error_rate": 1.5})
+    slow, quick = OracleUser(user, seed=1), OracleUser(base, seed=1)
+    assert 0.7 * 0.75 <= slow.reaction() <= 0.7 * 1.25 and quick.reaction() < 0.4 * 1.25
 
 
 def test_oracle_reaches_subgoals_in_closed_loop():

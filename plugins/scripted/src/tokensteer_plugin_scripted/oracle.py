@@ -8,7 +8,9 @@ axis-aligned legs, as users of the six-direction interface do.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 from tokensteer_proto.messages import DIRECTION_VECTORS
@@ -40,6 +42,20 @@ class OracleSettings:
         unknown = set(self.axes) - set(AXES)
         if unknown:
             raise ValueError(f"unknown axes {sorted(unknown)}")
+
+
+EPISODE_FIELDS = ("tolerance_m", "burst_s", "min_burst_s", "expected_speed", "reaction_s", "reaction_jitter", "error_rate")
+"""The numeric settings an episode may give its own user (`EpisodeCommand.detail`): one simulated
+person of a population, each with their own reaction time, error rate, burst length and speed."""
+
+
+def oracle_for(base: OracleSettings, detail: Mapping[str, Any]) -> OracleSettings:
+    """`base` with the `EPISODE_FIELDS` that `detail` names; a bad value raises ValueError, named."""
+    given = {k: float(detail[k]) for k in EPISODE_FIELDS if k in detail and detail[k] is not None}
+    return replace(base, **given) if given else base
+
+
+assert set(EPISODE_FIELDS) <= {f.name for f in fields(OracleSettings)}
 
 
 class OracleUser:

@@ -13,7 +13,7 @@ from tokensteer_intent.plugin import IntentInput, PluginContext
 from tokensteer_proto.clock import Clock, WallClock
 from tokensteer_proto.messages import EpisodeEvent, RobotState, UserGoal
 
-from .oracle import OracleSettings, OracleUser
+from .oracle import EPISODE_FIELDS, OracleSettings, OracleUser, oracle_for
 from .script import Step, at, read
 
 END_KINDS = ("success", "timeout", "stopped", "error")
@@ -77,7 +77,9 @@ class ScriptedPlugin:
                     protocol (e.g. steer toward the target for the first second of the episode).
                     The episode's start command may choose for that episode (`EpisodeCommand.detail`,
                     copied into the started event): `user` (script, oracle or none), `script`
-                    (inline steps), `magnitude` (m/s); the oracle's randomness is then seeded with
+                    (inline steps), `magnitude` (m/s), and the oracle's own settings
+                    (`oracle.EPISODE_FIELDS`: reaction_s, error_rate, burst_s, expected_speed, ...;
+                    one simulated person per episode); the oracle's randomness is then seeded with
                     `seed` + the episode's seed, so an episode replays exactly
         magnitude   speed (m/s) of every press (default: the intent service's filter magnitude)
         rate_hz     re-send rate of a held key (default 20)
@@ -100,8 +102,7 @@ class ScriptedPlugin:
         self.steps = read(str(options["script"])) if "script" in options else None
         self.targets = _points(options["targets"]) if "targets" in options else []
         self.goals = list(self.targets)
-        names = ("tolerance_m", "burst_s", "min_burst_s", "expected_speed", "reaction_s", "reaction_jitter", "error_rate")
-        o = {k: options[k] for k in names if k in options}
+        o = {k: options[k] for k in EPISODE_FIELDS if k in options}
         axes = tuple(a.strip() for a in str(options["axes"]).split(",")) if "axes" in options else None
         self.oracle = OracleSettings(**{k: float(v) for k, v in o.items()}, **({"axes": axes} if axes else {}))
         self.seed = int(options.get("seed", 0))
@@ -168,6 +169,7 @@ class ScriptedPlugin:
             played = event.episode_id
             try:
                 mode, steps, magnitude = self._plan(event)
+                oracle = oracle_for(self.oracle, event.detail)
             except ValueError as exc:
                 self.context.log.warning("episode user refused", extra={"episode": played, "reason": str(exc)[:200]})
                 continue
@@ -175,7 +177,7 @@ class ScriptedPlugin:
             if mode == "script":
                 yield from self._play(steps, played)
             elif mode == "oracle":
-                self.user = OracleUser(self.oracle, self.seed + (event.seed or 0))
+                self.user = OracleUser(oracle, self.seed + (event.seed or 0))
                 self.goals = list(self.targets)
                 yield from self._oracle(played)
             if mode != "none" and not self._closed.is_set():
