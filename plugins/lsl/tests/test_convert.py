@@ -62,7 +62,7 @@ def test_bad_options_are_refused_when_built(options):
 
 
 def test_good_samples_carry_wall_clock_stamps_and_the_mapping():
-    conv = converter({"x": "vx", "y": "vy", "z": "vz", "scale": 2.0, "frame": "screen", "units": "m/s"})
+    conv = converter({"x": "vx", "y": "vy", "z": "vz", "scale": 2.0, "frame": "screen", "units": "m/s", "max_rate_hz": 0})
     out = run(conv, [[0.1, 0.2, 0.0, 1, 1, 0], [0.3, 0.0, 0.1, 1, 1, 1]], [49.98, 49.99])
     assert [type(o) for o in out] == [IntentInput, IntentInput]
     np.testing.assert_allclose(out[1].velocity, [0.6, 0.0, 0.2])
@@ -160,15 +160,33 @@ def test_whatever_the_stream_does_the_stamps_yielded_never_go_back():
     check()
 
 
-@pytest.mark.parametrize("rate,expected", [(100.0, 2), (0.0, 20)])
-def test_a_fast_stream_is_averaged_into_bins_of_max_rate(rate, expected):
-    conv = converter({"max_rate_hz": rate, "confidence": "p"})
-    ts = 49.9 + 0.0005 + np.arange(20) * 0.001  # 20 samples at 1 kHz: two 10 ms bins
-    rows = [[0.1 * k, 0, 0, 1, 0.5 + 0.01 * k, 0] for k in range(20)]
-    out = run(conv, rows, ts)
-    assert len(out) == expected and all(o.kind == "continuous" for o in out)
+@pytest.mark.parametrize("rate,expected", [(100.0, (100, 102)), (50.0, (50, 52)), (0.0, (1000, 1000))])
+def test_a_fast_stream_is_sent_on_at_max_rate_as_means_of_what_arrived(rate, expected):
+    conv = converter({"max_rate_hz": rate, "confidence": "p", "max_age_s": 5})
+    ts = 49.0 + np.arange(1000) * 0.001  # 1 s at 1 kHz, pulled in chunks of 7 (chunks do not split the periods)
+    rows = np.array([[np.sin(k / 50.0), 0, 0, 1, 0.5, 0] for k in range(1000)])
+    out = []
+    for a in range(0, 1000, 7):
+        out += run(conv, rows[a:a + 7], ts[a:a + 7])
+    assert all(o.kind == "continuous" for o in out)
+    assert expected[0] <= len(out) <= expected[1] and conv.counts["accepted"] == 1000
+    assert out[0].source_stamp == pytest.approx(ts[0] + 950.0)  # the first sample goes at once
+    gaps = np.diff([o.source_stamp for o in out])
     if rate:
-        assert out[0].velocity[0] == pytest.approx(np.mean([0.1 * k for k in range(10)]))
-        assert out[0].confidence == pytest.approx(np.mean([0.5 + 0.01 * k for k in range(10)]))
-        assert out[1].source_stamp == pytest.approx(ts[-1] + 950.0)  # stamped with its newest sample
-    assert conv.counts["accepted"] == 20 and conv.counts["sent"] == expected
+        assert gaps.min() >= 1.0 / rate - 1e-9 and gaps.max() <= 1.0 / rate + 0.001 + 1e-9
+        # each send is the mean of the samples since the previous one
+        second = rows[1:int(round(1000 / rate)) + 1, 0].mean()
+        assert out[1].velocity[0] == pytest.approx(second)
+
+
+def test_a_child_that_isolates_joins_its_parents_session():
+    import os
+    import subprocess
+    import sys
+
+    from tokensteer_plugin_lsl import loopback
+
+    parent = loopback.isolate()
+    code = "from tokensteer_plugin_lsl import loopback; print(loopback.isolate())"
+    child = subprocess.run([sys.executable, "-c", code], env=dict(os.environ), capture_output=True, text=True, timeout=60)
+    assert child.stdout.strip() == str(parent)

@@ -1,7 +1,8 @@
 """`tokensteer bci-neural`: a synthetic neural outlet and the simulated user behind it.
 
 A cosine-tuned Poisson population (the neural-replay generator's: 48 neurons, baselines 5-20 Hz,
-depth 8-20 Hz, drifting baselines) fires in bins of 1/rate s, published as the `Spikes` stream.
+depth 8-20 Hz, drifting baselines) fires in bins of 1/rate s, published as the `Spikes` stream
+in 10 ms blocks (each sample with its own timestamp).
 The user first does a calibration block of center-out reaches (every direction in turn, the cue
 stream says which and flags the block), then rests, and reaches when the task program's
 markers say so (`reach x y z seconds`, from `tokensteer bci-demo`).
@@ -77,9 +78,11 @@ def run(options: NeuralOptions, report: Callable[[str], None] = print) -> int:
     rng = np.random.default_rng(options.seed)
     tuning = make_tuning(rng, settings)
     user = SimulatedUser(options, settings, rng)
+    block = max(1, int(round(options.rate_hz / 100)))  # pushed in 10 ms blocks, as amplifiers deliver them
     neural = make_outlet(streams.NEURAL, [f"unit{i}" for i in range(settings.n_neurons)], options.rate_hz,
-                         stream_type="Spikes", unit="count")
-    cue = make_outlet(streams.CUE, ["vx", "vy", "vz", "calibration"], options.rate_hz, stream_type="Cue")
+                         stream_type="Spikes", unit="count", chunk=block)
+    cue = make_outlet(streams.CUE, ["vx", "vy", "vz", "calibration"], options.rate_hz, stream_type="Cue", chunk=block)
+    pending: tuple[list, list, list] = ([], [], [])
     task = _TaskInbox()
     report(f"neural outlet {streams.NEURAL!r}: {settings.n_neurons} units at {options.rate_hz:g} Hz; "
            f"calibration block {len(user.calibration) * settings.bin_s:.0f} s, then reaches on {streams.TASK!r} markers")
@@ -93,9 +96,13 @@ def run(options: NeuralOptions, report: Callable[[str], None] = print) -> int:
         v, calibrating = user.next()
         drift += rng.normal(0.0, step, settings.n_neurons)
         counts = rng.poisson(firing_rate(tuning, v, drift) * settings.bin_s).astype(np.float32)
-        stamp = pylsl.local_clock()
-        neural.push_sample(counts.tolist(), stamp)
-        cue.push_sample([float(v[0]), float(v[1]), float(v[2]), float(calibrating)], stamp)
+        pending[0].append(counts.tolist())
+        pending[1].append([float(v[0]), float(v[1]), float(v[2]), float(calibrating)])
+        pending[2].append(pylsl.local_clock())
+        if len(pending[2]) >= block:
+            neural.push_chunk(pending[0], pending[2])
+            cue.push_chunk(pending[1], pending[2])
+            pending = ([], [], [])
         if i + 1 == len(user.calibration):
             report("calibration block done")
         i += 1

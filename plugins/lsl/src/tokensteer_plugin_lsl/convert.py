@@ -23,6 +23,10 @@ from .channels import ResolvedMap
 from .settings import LslSettings
 from .timing import VERDICTS, StampMapper
 
+REASONS = (None, *(f"timestamp {v}" for v in VERDICTS[1:]), "non-finite velocity", "confidence outside [0, 1]",
+           "gate closed")
+"""Why a sample does not steer, by code (0: it does)."""
+
 
 @dataclass
 class ChunkConverter:
@@ -38,65 +42,81 @@ class ChunkConverter:
     _last_counter: float | None = None
     _reason: str | None = None
     _last_yielded: float = float("-inf")
+    _pending: list | None = None
+    """Sound samples not sent yet: [velocity sum, confidence sum, count]."""
+    _period_from: float = float("-inf")
+    """Where the running send period began (the last send; -inf: send the next sound sample at once)."""
 
     def convert(self, rows: np.ndarray, timestamps: np.ndarray) -> Iterator[IntentInput | tuple[str, str]]:
-        """Yield the chunk's sound samples in order (averaged into bins of 1/max_rate_hz),
-        ("refused", reason) whenever the stream turns unsound (for the plugin to log), and a
-        release when the chunk's newest sample is unsound while steering: what the stream says
-        *now* is "do not know"."""
+        """Yield the stream's sound samples in order — averaged: one intent sample each time the
+        newest sound sample is 1/max_rate_hz past the last one sent (the mean of all sound samples
+        since; the rest waits for the next chunk) —, ("refused", reason) whenever the stream
+        turns unsound (for the plugin to log), and a release when the chunk's newest sample is
+        unsound while steering: what the stream says *now* is "do not know". Vectorised: a 1 kHz
+        stream costs a loop over runs and sends, not over samples."""
         rows = np.asarray(rows, dtype=np.float64).reshape(len(timestamps), -1)
+        if not len(rows):
+            return
         self.counts["received"] += len(rows)
         self._count_gaps(rows)
         stamps, verdict = self.stamps.map(timestamps)
         velocity = self.channels.velocity(rows, self.settings.scale)
-        confidence = rows[:, self.channels.confidence] if self.channels.confidence is not None else np.ones(len(rows))
-        rate = self.settings.max_rate_hz
-        pending: list[int] = []
-        reason = None
-        for i in range(len(rows)):
-            reason = self._unsound(rows[i], velocity[i], confidence[i], int(verdict[i]))
-            if reason is None:
-                self.counts["accepted"] += 1
-                if pending and (not rate or np.floor(stamps[i] * rate) != np.floor(stamps[pending[-1]] * rate)):
-                    yield self._sample(pending, velocity, confidence, stamps)
-                    pending = []
-                pending.append(i)
+        ch = self.channels
+        confidence = rows[:, ch.confidence] if ch.confidence is not None else np.ones(len(rows))
+        code = verdict.astype(np.int64)  # 0 sound, else an index into REASONS
+        code[(code == 0) & ~np.all(np.isfinite(velocity), axis=1)] = 4
+        code[(code == 0) & ~((confidence >= 0.0) & (confidence <= 1.0))] = 5
+        if ch.gate is not None:
+            code[(code == 0) & ~(rows[:, ch.gate] >= self.settings.gate_threshold)] = 6
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(code)) + 1])  # runs of sound samples or of one reason
+        for a, b in zip(starts, np.append(starts[1:], len(rows))):
+            if code[a] == 0:
+                self.counts["accepted"] += int(b - a)
+                yield from self._accumulate(velocity[a:b], confidence[a:b], stamps[a:b])
                 continue
-            if pending:
-                yield self._sample(pending, velocity, confidence, stamps)
-                pending = []
-            self.counts[reason] += 1
+            self._pending, self._period_from = None, float("-inf")  # what waited is older than this: it does not steer
+            reason = REASONS[code[a]]
+            self.counts[reason] += int(b - a)
             if reason != self._reason:
                 self._reason = reason
                 if reason != "gate closed":
                     yield ("refused", reason)
             if reason == "gate closed":  # the decoder says rest: stop steering at once
                 yield from self._release(self._last_yielded)
-        if pending:
-            yield self._sample(pending, velocity, confidence, stamps)
-        if reason is not None:
+        if code[-1] != 0:
             yield from self._release(self._last_yielded)
 
-    def _unsound(self, row: np.ndarray, velocity: np.ndarray, confidence: float, verdict: int) -> str | None:
-        """Why this sample must not steer, or None."""
-        if verdict:
-            return f"timestamp {VERDICTS[verdict]}"
-        if not np.all(np.isfinite(velocity)):
-            return "non-finite velocity"
-        if not 0.0 <= confidence <= 1.0:
-            return "confidence outside [0, 1]"
-        if self.channels.gate is not None and not row[self.channels.gate] >= self.settings.gate_threshold:
-            return "gate closed"
-        return None
+    def _accumulate(self, velocity: np.ndarray, confidence: np.ndarray, stamps: np.ndarray) -> Iterator[IntentInput]:
+        """Add a run of sound samples; send the mean whenever a send period is complete (the first
+        sound sample after a start, a refusal or a release goes at once)."""
+        period = 1.0 / self.settings.max_rate_hz if self.settings.max_rate_hz else 0.0
+        begin = 0
+        while begin < len(stamps):
+            due = np.flatnonzero(stamps[begin:] - self._period_from >= period - 1e-12)
+            if not len(due):
+                break
+            end = begin + int(due[0]) + 1
+            yield self._send(velocity[begin:end], confidence[begin:end], float(stamps[end - 1]))
+            begin = end
+        if begin < len(stamps):
+            v, c, n = velocity[begin:].sum(axis=0), float(confidence[begin:].sum()), len(stamps) - begin
+            if self._pending is None:
+                self._pending = [v, c, n]
+            else:
+                self._pending = [self._pending[0] + v, self._pending[1] + c, self._pending[2] + n]
 
-    def _sample(self, idx: list[int], velocity: np.ndarray, confidence: np.ndarray, stamps: np.ndarray) -> IntentInput:
-        """One intent sample for sound samples `idx` (their mean; stamped with the newest)."""
+    def _send(self, velocity: np.ndarray, confidence: np.ndarray, stamp: float) -> IntentInput:
+        """One intent sample: the mean of what waited and `velocity` (stamped with the newest)."""
+        v, c, n = velocity.sum(axis=0), float(confidence.sum()), len(velocity)
+        if self._pending is not None:
+            v, c, n = v + self._pending[0], c + self._pending[1], n + self._pending[2]
+            self._pending = None
         self._reason = None
         self.steering = True
-        self._last_yielded = float(stamps[idx[-1]])
+        self._last_yielded = self._period_from = stamp
         self.counts["sent"] += 1
-        return IntentInput.continuous(velocity[idx].mean(axis=0).tolist(), self._last_yielded, frame=self.settings.frame,
-                                      units=self.settings.units, confidence=float(confidence[idx].mean()))
+        return IntentInput.continuous((v / n).tolist(), stamp, frame=self.settings.frame, units=self.settings.units,
+                                      confidence=c / n)
 
     def release(self, reason: str) -> Iterator[IntentInput | tuple[str, str]]:
         """Stop steering now (the stream stalled or was lost): a release, stamped now, if steering."""
@@ -106,6 +126,7 @@ class ChunkConverter:
         yield from self._release(max(self.stamps.wall_clock(), self._last_yielded))
 
     def _release(self, stamp: float) -> Iterator[IntentInput]:
+        self._pending, self._period_from = None, float("-inf")
         if self.steering:
             self.steering = False
             self._last_yielded = stamp

@@ -74,15 +74,22 @@ def configure(session: str | None = None, *, override: bool = False) -> Path:
 
 
 _isolated: Path | None = None
+ISOLATED_ENV = "TOKENSTEER_LSL_ISOLATED"
+"""Set by `isolate()` to the file it made, so that a child process calling it joins the same session."""
 
 
 def isolate() -> Path:
     """For tests and benchmarks: a fresh loopback session for this process and its children,
     whatever `LSLAPICFG` said before (a lab's file must not leak into a test). Idempotent within a
-    process, so every test module of one run shares one session."""
+    process, so every test module of one run shares one session, and a child process that calls
+    it (a benchmark's helper) joins its parent's session instead of making its own."""
     global _isolated
+    inherited = os.environ.get(ISOLATED_ENV)
+    if inherited and os.environ.get(ENV) == inherited:  # a child of an isolated run: join its session
+        _isolated = Path(inherited)
     if _isolated is None or os.environ.get(ENV) != str(_isolated):
         _isolated = configure(unique_session("test"), override=True)
+        os.environ[ISOLATED_ENV] = str(_isolated)
     return _isolated
 
 

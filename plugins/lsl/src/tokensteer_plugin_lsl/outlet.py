@@ -1,7 +1,8 @@
 """`python -m tokensteer_plugin_lsl.outlet`: a test velocity outlet — try the plugin without a BCI.
 
 Publishes a constant (or slowly turning) velocity as an LSL stream with labelled channels
-(`vx`, `vy`, `vz`, and `counter` with `--counter`), at `--rate` Hz, for `--seconds`. Faults for
+(`vx`, `vy`, `vz`, and `counter` with `--counter`), at `--rate` Hz, for `--seconds`, pushed in
+blocks of `--chunk` samples (each with its own timestamp) as amplifiers deliver them. Faults for
 tests: `--nan-after S` sends NaN from then on, `--future S` stamps every sample S seconds ahead,
 `--format string` publishes text. It prints one JSON line when the outlet is up.
 """
@@ -21,7 +22,7 @@ FORMATS = {"float32": pylsl.cf_float32, "double64": pylsl.cf_double64, "string":
 
 
 def make_outlet(name: str, labels: list[str], rate_hz: float, *, stream_type: str = "Velocity", source_id: str = "",
-                channel_format: str = "float32", unit: str = "normalized") -> pylsl.StreamOutlet:
+                channel_format: str = "float32", unit: str = "normalized", chunk: int = 1) -> pylsl.StreamOutlet:
     """An outlet with `desc/channels/channel/label` (and unit) set, as LSL's conventions ask."""
     info = pylsl.StreamInfo(name, stream_type, len(labels), rate_hz, FORMATS[channel_format], source_id or name)
     channels = info.desc().append_child("channels")
@@ -29,7 +30,7 @@ def make_outlet(name: str, labels: list[str], rate_hz: float, *, stream_type: st
         ch = channels.append_child("channel")
         ch.append_child_value("label", label)
         ch.append_child_value("unit", unit)
-    return pylsl.StreamOutlet(info, chunk_size=1)
+    return pylsl.StreamOutlet(info, chunk_size=chunk)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,14 +47,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--future", type=float, default=0.0, help="stamp samples this many seconds ahead")
     p.add_argument("--format", choices=sorted(FORMATS), default="float32")
     p.add_argument("--wait-consumer", type=float, default=0.0, help="wait up to this long for an inlet first")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="samples a push, each with its own timestamp, as amplifiers deliver blocks (default: rate/100, at least 1)")
     a = p.parse_args(argv)
     v = np.array([float(x) for x in a.vector.split(",")])
     labels = ["vx", "vy", "vz"][: len(v)] + (["counter"] if a.counter else [])
-    outlet = make_outlet(a.name, labels, a.rate, stream_type=a.type, source_id=a.source_id, channel_format=a.format)
+    chunk = a.chunk or max(1, int(round(a.rate / 100)))
+    outlet = make_outlet(a.name, labels, a.rate, stream_type=a.type, source_id=a.source_id, channel_format=a.format,
+                         chunk=chunk)
     print(json.dumps({"outlet": a.name, "channels": labels, "rate_hz": a.rate}), flush=True)
     if a.wait_consumer:
         outlet.wait_for_consumers(a.wait_consumer)
     period, t0, i = 1.0 / a.rate, time.monotonic(), 0
+    block: list = []
+    stamps: list[float] = []
     while (elapsed := time.monotonic() - t0) < a.seconds:
         angle = math.radians(a.turn_deg_s * elapsed)
         row = v.copy()
@@ -63,7 +70,11 @@ def main(argv: list[str] | None = None) -> int:
         sample = list(row) + ([float(i)] if a.counter else [])
         if a.format == "string":
             sample = [str(x) for x in sample]
-        outlet.push_sample(sample, pylsl.local_clock() + a.future)
+        block.append(sample)
+        stamps.append(pylsl.local_clock() + a.future)
+        if len(block) >= chunk:
+            outlet.push_chunk(block, stamps)
+            block, stamps = [], []
         i += 1
         delay = t0 + i * period - time.monotonic()
         if delay > 0:

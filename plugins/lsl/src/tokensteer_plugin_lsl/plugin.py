@@ -32,6 +32,8 @@ class LslPlugin:
         resolve_timeout_s       how long start() waits for the stream (5)
         max_future_s, max_age_s timestamps beyond now + 0.1 s or older than 0.5 s do not steer
         stall_s                 silence that counts as a stall (default: 5 sample periods)
+        max_rate_hz             at most this many samples a second go on, each the mean of those
+                                since the last (50; 0: every sample)
 
     At start the stream must be there and readable as a velocity, else `PluginError` and nothing
     is published. Afterwards nothing that goes wrong moves the robot: a stall or a lost stream
@@ -48,6 +50,10 @@ class LslPlugin:
         self._stream: OpenStream | None = None
         self._converter: ChunkConverter | None = None
         self.context: PluginContext | None = None
+        rate = self.settings.max_rate_hz
+        self._pull = {"timeout": 1.0 / rate} if rate else {"timeout": 0.05, "min_samples": 1}
+        """One pull per send period (a 1 kHz stream costs 50 pulls a second, not 1,000), or at
+        once for every sample when every sample is sent on."""
 
     # ----- lifecycle --------------------------------------------------------------------------
     def start(self, context: PluginContext) -> None:
@@ -93,7 +99,7 @@ class LslPlugin:
             stream, conv = self._stream, self._converter
             assert stream is not None and conv is not None
             try:
-                rows, timestamps = stream.inlet.pull_chunk(timeout=0.05, max_samples=4096, min_samples=1, as_numpy=True)
+                rows, timestamps = stream.inlet.pull_chunk(**self._pull, max_samples=4096, as_numpy=True)
                 conv.stamps.correction = stream.inlet.time_correction(timeout=0.0)
             except pylsl.util.LostError:
                 self._warn("stream lost; resolving it again", **stream.describe())

@@ -40,9 +40,11 @@ class LslSettings:
     max_age_s: float = 0.5
     buffer_s: int = 10
     stats_s: float = 10.0
-    max_rate_hz: float = 100.0
-    """Sound samples are averaged into bins of 1/max_rate_hz s (a boxcar on what has arrived: no
-    waiting), so a 1 kHz decoder feeds the filter at 100 Hz; 0 passes every sample on."""
+    max_rate_hz: float = 50.0
+    """At most this many intent samples a second: each is the mean of the sound samples since the
+    previous one, sent as soon as the newest is 1/max_rate_hz past it (so a 1 kHz decoder feeds the
+    filter at 50 Hz, the usual BCI decoding rate, and nothing waits for a bin to fill); 0 sends
+    every sample on."""
 
     @classmethod
     def from_options(cls, options: Mapping[str, Any]) -> LslSettings:
@@ -65,7 +67,7 @@ class LslSettings:
             resolve_timeout_s=_float(options, "resolve_timeout_s", 5.0), retry_s=_float(options, "retry_s", 1.0, 0.01),
             stall_s=_float(options, "stall_s", None, 0.001), max_future_s=_float(options, "max_future_s", 0.1),
             max_age_s=_float(options, "max_age_s", 0.5, 0.001), buffer_s=buffer_s,
-            stats_s=_float(options, "stats_s", 10.0, 0.1), max_rate_hz=_float(options, "max_rate_hz", 100.0),
+            stats_s=_float(options, "stats_s", 10.0, 0.1), max_rate_hz=_float(options, "max_rate_hz", 50.0),
         )
 
     def stall_for(self, nominal_rate_hz: float) -> float:

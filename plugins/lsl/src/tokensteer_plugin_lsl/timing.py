@@ -50,13 +50,10 @@ class StampMapper:
         verdict[~np.isfinite(stamps)] = 1
         verdict[stamps > now + self.max_future_s] = 1
         verdict[(verdict == 0) & (stamps < now - self.max_age_s)] = 2
-        last = self.last
-        for i in np.flatnonzero(verdict == 0):  # in order: each must not go back before the last
-            if stamps[i] < last:
-                verdict[i] = 3
-            else:
-                last = stamps[i]
-        self.last = last
+        ok = np.where(verdict == 0, stamps, -np.inf)
+        before = np.maximum.accumulate(np.concatenate([[self.last], ok]))[:-1]  # the newest accepted before each
+        verdict[(verdict == 0) & (stamps < before)] = 3  # in order: none may go back before the last
+        self.last = float(max(self.last, ok.max(initial=-np.inf)))
         for k, name in enumerate(VERDICTS):
             self.counts[name] += int(np.sum(verdict == k))
         return stamps, verdict
