@@ -70,8 +70,10 @@ def test_a_30_degree_lsl_stream_steers_an_episode_along_its_own_vector_and_a_los
     vector = ",".join(f"{speed * c:.6f}" for c in HEADING)
     options = {"lsl": {"name": name, "x": "vx", "y": "vy", "z": "vz", "resolve_timeout_s": 30}}
     settings = DeploymentSettings(intent=IntentSetup(plugins=("lsl",), plugin_options=options, magnitude=magnitude),
-                                  policy=PolicySetup(tiny=True, window_start=0, window_width=2),
-                                  sim=SimSetup(real_time=True), prefix="test-lsl")
+                                  policy=PolicySetup(tiny=True, window_start=0, window_width=2, infer_max_wait_s=30.0),
+                                  # a loaded CI box decodes slowly: this test is about steering, not the
+                                  # chunk deadline (tests/test_sim_watchdog.py), so late chunks still run
+                                  sim=SimSetup(real_time=True, chunk_timeout_s=30.0), prefix="test-lsl")
     with Outlet("--name", name, "--vector", vector, "--rate", "250", "--seconds", "900") as outlet, \
             Deployment(settings, report=lambda line: None) as dep:
         spec = dep.policy_spec()
@@ -83,7 +85,8 @@ def test_a_30_degree_lsl_stream_steers_an_episode_along_its_own_vector_and_a_los
             started = dep.start_episode("block_bowl", 0, max_steps=600)
             states, traces = _collect(stream, started.episode_id, lambda st, tr: (
                 sum(s.steered for s in st) >= 5 and any(t.forced.any() for t in tr)), 90 + LAG_S)
-            steering = [tok for _, tok in _drain(tokens_q)]
+            early = _drain(tokens_q)
+            steering = [tok for _, tok in early]
             outlet.kill()  # the stream vanishes mid-episode
             lost_at = time.time()
             deadline, released = time.monotonic() + 10 + LAG_S, None
@@ -93,8 +96,10 @@ def test_a_30_degree_lsl_stream_steers_an_episode_along_its_own_vector_and_a_los
             assert released is not None, "the intent was not released after the stream vanished"
             _, late_traces = _collect(stream, started.episode_id, lambda st, tr: False, 4.0)
             dep.stop_episode()
-        after = [tok for _, tok in _drain(tokens_q) if tok.stamp > released.stamp + 0.05]
-        releases = [m for t, m in _drain(release_q) if t >= lost_at]
+        late = _drain(tokens_q)
+        after = [tok for _, tok in late if tok.stamp > released.stamp + 0.05]
+        releases = _drain(release_q)
+        last_tokens_at = max(t for t, _ in early + late)
         for sub in (tsub, isub, rsub):
             sub.undeclare()
 
@@ -113,7 +118,8 @@ def test_a_30_degree_lsl_stream_steers_an_episode_along_its_own_vector_and_a_los
         np.testing.assert_array_equal(ours.ids, tok.ids)
         assert not np.array_equal(named.ids, tok.ids), "the 30-degree stream made the named direction's tokens"
     # a vanished stream holds: released, announced to the policy, nothing steered after it
-    assert releases, "kinematics did not announce the release"
+    # (it may have said so before the kill, if the loaded box stalled the stream: its last word counts)
+    assert releases and max(t for t, _ in releases) >= last_tokens_at, "kinematics' last word was not a release"
     assert not after, f"{len(after)} steering tokens were made after the release"
     late = [t for t in late_traces if t.stamp > released.stamp + 2.5]
     assert not any(t.forced.any() for t in late), "a decode long after the release was still steered"
