@@ -63,10 +63,10 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
     sub = client.declare_subscriber(keys.policy_trace, lambda s: traces.put(codec.decode(s.payload.to_bytes(), DecodeTrace)))
     seq = iter(range(1, 1000))
 
-    def steer(ttl=5.0, spec_version=spec.spec_version, episode="ep", age=0.0):
-        """Tokens made `age` seconds ago. No wait after: this session's put reaches the policy
-        before its next query, and the policy takes in steering and control before each decode."""
-        made = time.time() - age
+    def steer(ttl=5.0, spec_version=spec.spec_version, episode="ep"):
+        """Tokens made now. No wait after: this session's put reaches the policy before its next
+        query, and the policy takes in steering and control before each decode."""
+        made = time.time()
         msg = SteeringTokens(stamp=made, seq=next(seq), sender="kin.test", ids=ids, chunk=np.zeros((10, 8)),
                              direction="left", vector=np.array([0.0, 1.0, 0.0]), magnitude=0.5, q=np.zeros(7),
                              horizon=10, spec_version=spec_version, episode_id=episode, expires=made + ttl)
@@ -91,7 +91,7 @@ def test_policy_injects_only_fresh_same_spec_same_episode_steering(client, polic
         assert chunk.steered and chunk.direction == "left" and (chunk.window_start, chunk.window_width) == (0, 2)
         assert trace.forced.tolist()[:3] == [True, True, False] and trace.ids[:2].tolist() == ids[:2].tolist()
 
-        steer(ttl=0.05, age=1.0)  # the newest tokens, but expired before the query
+        steer(ttl=0.0)  # the newest tokens (they supersede the fresh ones), expired the moment they were made
         chunk, trace = infer(2)
         assert not chunk.steered and not trace.forced.any()
 

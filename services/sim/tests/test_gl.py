@@ -41,7 +41,7 @@ def test_this_test_process_renders_offscreen() -> None:
     assert loaded_backend() in OFFSCREEN
 
 
-@pytest.mark.parametrize("first", ["import tokensteer_sim", "import tokensteer"])
+@pytest.mark.parametrize("first", ["import tokensteer_sim", "import tokensteer.training"])  # the in-process renderers
 def test_renders_without_mujoco_gl_when_tokensteer_is_imported_first(first: str) -> None:
     out = _python(f"{first}\nimport mujoco\n{RENDER}")
     assert "rendered (16, 16, 3)" in out.stdout, out.stdout + out.stderr
