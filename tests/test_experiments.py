@@ -24,6 +24,7 @@ from tokensteer.client import Deployment  # noqa: E402
 from tokensteer.experiments.runner import DeploymentOptions, TrialRunner  # noqa: E402
 from tokensteer.experiments.store import RecordStore, SettingMismatch  # noqa: E402
 from tokensteer.experiments.trials import Trial, control, steer_script  # noqa: E402
+from tokensteer.experiments.users import population  # noqa: E402
 from tokensteer_policy.policy_dir import PolicyDir
 from tokensteer_policy.settings import EMBEDDED_EXECUTE_STEPS  # noqa: E402
 from tokensteer_proto.messages import SteeringControl  # noqa: E402
@@ -121,13 +122,15 @@ def all_run(tmp_path_factory, fast):
 @pytest.mark.timeout(1800)
 def test_every_experiment_runs_end_to_end_and_writes_its_report(all_run):
     out, summary = all_run
-    assert list(summary["experiments"]) == experiment_names() == ["window", "start-index", "entropy", "language", "user-study"]
+    assert list(summary["experiments"]) == experiment_names() == ["window", "start-index", "entropy", "language", "user-study",
+                                                                  "user-sensitivity"]
     combined = (out / "report.md").read_text()
     for name in experiment_names():
         exp = make_experiment(name, QUICK)
         records = RecordStore(out / name).load()
         assert [r["key"] for r in records] == [t.key for t in exp.trials()]
         assert all(r["end"] in ("success", "timeout") and len(r["path"]) == r["steps"] + 1 for r in records)
+        assert all(r["max_steps"] == 12 and r["key_s"] is not None and r["steered_steps"] is not None for r in records)
         report = (out / name / "report.md").read_text()
         assert "joined" in report and "paper" in report and "Where we differ" in report
         figures = [line.split("](")[1].rstrip(")") for line in report.splitlines() if line.startswith("![")]
@@ -138,7 +141,16 @@ def test_every_experiment_runs_end_to_end_and_writes_its_report(all_run):
     language = [r for r in RecordStore(out / "language").load() if r["tags"]["condition"] == "autonomous"]
     assert all(r["tokens_forced"] == 0 for r in language)
     entropy = RecordStore(out / "entropy").load()
-    assert all(r["traces"][0]["forced"][:2] == [1, 1] for r in entropy)
+    assert all(r["traces"][0]["forced"][:2] == ([1, 1] if r["tags"]["condition"] == "steered" else [0, 0]) for r in entropy)
+    assert {r["tags"]["condition"] for r in entropy} == {"steered", "unsteered"}
+    oracle = [r for r in RecordStore(out / "user-study").load() if r["tags"]["condition"] == "steered"]
+    assert all(r["user"]["user_id"] == "u1" and r["user"]["reaction_s"] == population()[0].reaction_s for r in oracle)
+    # the report again from the records alone: the same tables
+    before = (out / "window" / "report.md").read_text()
+    subprocess.run([sys.executable, "-m", "tokensteer", "experiment", "report", str(out)], cwd=REPO, check=True,
+                   capture_output=True, timeout=300)
+    after = (out / "window" / "report.md").read_text()
+    assert after.split("Reproduce:")[1] == before.split("Reproduce:")[1] and "SIR (pick)" in after
 
 
 @pytest.mark.e2e
@@ -206,7 +218,7 @@ def test_condition_docstring_example_builds_a_soft_rule_control():
     assert result.attempted == 1 and result.failed == 0
     control = SteeringControl(stamp=0.0, seq=0, sender="test", **Condition.parse("soft w2:window_width=2,rule=soft:beta=2;sigma=4").control)
     assert (control.window_width, control.rule.kind, control.rule.beta, control.rule.sigma) == (2, "soft", 2.0, 4.0)
-    assert make_experiment("window", Params(paper=True)).n == 4 and make_experiment("user-study", Params(paper=True)).steps["sponge_swap"] == 3600
+    assert make_experiment("window", Params(paper=True)).n == 4 and make_experiment("user-study", Params(paper=True)).limit("sponge_swap") == 3600
 
 
 def test_an_unknown_experiment_is_named(tmp_path):

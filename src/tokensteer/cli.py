@@ -439,7 +439,8 @@ def demo(
 
 @app.command()
 def experiment(
-    name: Annotated[str, typer.Argument(help="window, start-index, entropy, language, user-study, or all.")],
+    name: Annotated[str, typer.Argument(help="window, start-index, entropy, language, user-study, user-sensitivity, or all; `report DIR` writes DIR's report again from its records.")],
+    directory: Annotated[Optional[Path], typer.Argument(help="With `report`: a run's directory (one experiment's, or `all`'s).")] = None,
     trials: Annotated[Optional[int], typer.Option(help="Trials per cell (default: each experiment's quick count; see the report).")] = None,
     seed_base: Annotated[Optional[int], typer.Option(help="First seed (default: each experiment's own).")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Output directory (default runs/experiments/NAME); an existing one is resumed.")] = None,
@@ -457,9 +458,23 @@ def experiment(
 ) -> None:
     """Run one of the paper's experiments over the real services (sim time, lockstep) and write DIR/report.md."""
     from .experiments.base import Condition, Params
-    from .experiments.run import names_for, run_experiments
+    from .experiments.run import names_for, regenerate, run_experiments
     from .experiments.runner import DeploymentOptions
 
+    if name == "report":
+        from .experiments.metrics import RecordError
+
+        if directory is None:
+            raise typer.BadParameter("`tokensteer experiment report DIR` needs the run's directory")
+        try:
+            for path in regenerate(directory):
+                typer.echo(str(path))
+        except (FileNotFoundError, RecordError, ValueError, KeyError) as exc:
+            typer.echo(f"[experiment] report: {exc}", err=True)
+            raise typer.Exit(2) from None
+        return
+    if directory is not None:
+        raise typer.BadParameter(f"a directory is for `report` only; use --out for where {name} writes")
     try:
         names_for(name)
     except ValueError as exc:
@@ -482,7 +497,7 @@ def experiment(
     try:
         summary = run_experiments(name, params, options, out or Path("runs/experiments") / name,
                                   fresh=fresh, report=lambda line: typer.echo(f"[experiment] {line}", err=True))
-    except (LaunchError, DeploymentError, TrialError, SettingMismatch, ValueError) as exc:
+    except (LaunchError, DeploymentError, TrialError, SettingMismatch, ValueError) as exc:  # RecordError is a ValueError
         typer.echo(f"[experiment] stopped: {exc} (run the same command again to resume)", err=True)
         raise typer.Exit(1) from None
     typer.echo(json.dumps(summary, indent=2))

@@ -18,19 +18,20 @@ import numpy as np
 
 from tokensteer_policy.policy_dir import PolicyDir
 from tokensteer_proto import robot
-from tokensteer_proto.messages import DecodeTrace, EpisodeEvent
+from tokensteer_proto.messages import DecodeTrace, DirectionIntent, EpisodeEvent, RobotState
 
 from ..client import (Deployment, DeploymentError, DeploymentSettings, IntentSetup, PolicySetup, Sampling, SimSetup,
                       episode_deadline_s)
 from ..client.environment import policy_environment
-from .trials import Trial
+from .trials import SCRIPT_USER, Trial
 
 ORACLE_OPTIONS = {"burst_s": 0.5, "reaction_s": 0.4, "error_rate": 0.05, "expected_speed": 0.5, "tolerance_m": 0.03}
 """The simulated user (paper appendix: short bursts at 0.5 m/s a key press), seeded per episode."""
 
 
 class TrialError(RuntimeError):
-    """A trial got no answer from the deployment (no start, or no end in time)."""
+    """A trial got no answer from the deployment (no start, or no end in time), or its episode
+    cannot be judged: decode traces or robot states lost, or the paper's steering missed."""
 
 
 @dataclass(frozen=True)
@@ -83,9 +84,11 @@ class TrialRunner:
     def __init__(self, deployment: Deployment) -> None:
         self.deployment = deployment
         self._stream = deployment.stream()
+        self._intents = deployment.stream(("intent",))
 
     def close(self) -> None:
         self._stream.close()
+        self._intents.close()
 
     def run(self, trial: Trial, timeout_s: float | None = None) -> dict[str, Any]:
         """One episode; returns its record. Raises TrialError when the deployment does not answer."""
@@ -93,6 +96,7 @@ class TrialRunner:
         wall0 = time.perf_counter()
         dep.set_control(**trial.control)
         self._stream.drain()
+        self._intents.drain()
         try:
             started = dep.start_episode(trial.task, trial.seed, instruction=trial.instruction, max_steps=trial.max_steps,
                                         detail=trial.user)
@@ -106,15 +110,48 @@ class TrialRunner:
             except DeploymentError as exc:
                 stopped = f"and the stop failed too: {exc}"
             raise TrialError(f"{trial.key}: no end of episode {started.episode_id} within {limit:.0f} s ({stopped})")
-        states = {s.step: s.ee_position for s in episode.states}
-        return record(trial, started, episode.end, states, episode.traces, time.perf_counter() - wall0)
+        check(trial, episode.end, episode.states, episode.traces)
+        intents = [m for m in self._intents.drain() if isinstance(m, DirectionIntent)]
+        return record(trial, started, episode.end, episode.states, episode.traces, time.perf_counter() - wall0,
+                      key_s=held_s(intents, started.stamp, episode.end.stamp))
 
 
-def record(trial: Trial, started: EpisodeEvent, end: EpisodeEvent, states: dict[int, np.ndarray],
-           traces: list[DecodeTrace], wall_s: float) -> dict[str, Any]:
-    """What a trial leaves: the sim's verdict, the tool path, token counts, and (apart) its timing."""
+def check(trial: Trial, end: EpisodeEvent, states: list[RobotState], traces: list[DecodeTrace]) -> None:
+    """Refuse an episode that cannot be judged: a decode trace or a robot state that never arrived
+    (token counts, entropies or the tool path would be wrong), or, in the paper's protocol (the
+    scripted user pressing from the first instant, steering on), a first chunk that was not steered."""
+    decodes = int(end.detail.get("chunks") or 0)
+    if len(traces) < decodes:
+        raise TrialError(f"{trial.key}: {decodes - len(traces)} of {decodes} decode traces lost")
+    steps = {s.step for s in states}
+    if len(steps) != int(end.step) + 1:
+        raise TrialError(f"{trial.key}: {int(end.step) + 1 - len(steps)} of {int(end.step) + 1} robot states lost")
+    if trial.user.get("user") == SCRIPT_USER and trial.control.get("enabled", True) and trial.control.get("window_width", 2):
+        first = min(traces, key=lambda t: t.step, default=None)
+        if first is None or first.step != 0 or first.window_width == 0:  # the rule acted on no position
+            raise TrialError(f"{trial.key}: the steering was missed — the first chunk (step "
+                             f"{None if first is None else first.step}) was not steered")
+
+
+def held_s(intents: list[DirectionIntent], start: float, end: float) -> float:
+    """Seconds (the intent service's clock: sim time in lockstep) of [start, end] during which the
+    user's intent was active — the time a key was held — from the intent service's messages."""
+    out = 0.0
+    ordered = sorted(intents, key=lambda m: m.stamp)
+    for m, nxt in zip(ordered, [*ordered[1:], None]):
+        if m.active:
+            a, b = max(m.stamp, start), min(end, nxt.stamp if nxt is not None else end)
+            out += max(0.0, b - a)
+    return round(out, 4)
+
+
+def record(trial: Trial, started: EpisodeEvent, end: EpisodeEvent, robot_states: list[RobotState],
+           traces: list[DecodeTrace], wall_s: float, key_s: float | None = None) -> dict[str, Any]:
+    """What a trial leaves: the sim's verdict, the tool path, token counts, the user's share of
+    the work (key held, actions from steered chunks), and (apart) its timing."""
     d = end.detail
     traces = sorted(traces, key=lambda t: t.step)
+    states = {s.step: s.ee_position for s in robot_states}
     steps = int(end.step)
     out: dict[str, Any] = {
         "key": trial.key, "task": trial.task, "seed": trial.seed, "instruction": started.instruction,
@@ -123,21 +160,28 @@ def record(trial: Trial, started: EpisodeEvent, end: EpisodeEvent, states: dict[
         "progress": d.get("progress"), "holds": d.get("holds"), "chunks": d.get("chunks"),
         "layout": {k: v for k, v in started.detail.items() if k.endswith(("_x", "_y"))},
         "cameras": [started.detail.get("width"), started.detail.get("height")],
-        "execute_steps": started.detail.get("execute_steps"),
+        "execute_steps": started.detail.get("execute_steps"), "max_steps": started.detail.get("max_steps", trial.max_steps),
+        "key_s": key_s, "steered_steps": sum(1 for s in {s.step: s for s in robot_states if s.step > 0}.values() if s.steered),
         "tokens_forced": int(sum(int(t.forced.sum()) for t in traces)),
         "tokens_total": int(sum(len(t.ids) for t in traces)),
         "steered_chunks": sum(1 for t in traces if t.forced.any()),
         "chunk_tokens": [len(t.ids) for t in traces],
         "path": [[round(float(x), 4) for x in states[k]] for k in sorted(states)],
     }
-    for name in ("picked", "picked_direction", "target", "target_direction", "stage", "path_length", "path_efficiency",
-                 "pick_path_efficiency", "drawer_opening"):
+    for name in ("picked", "picked_direction", "placed", "placed_direction", "target", "target_direction", "stage",
+                 "path_length", "path_efficiency", "pick_path_efficiency", "drawer_opening"):
         if name in d:
             out[name] = d[name]
     if trial.keep_traces:
         out["traces"] = [{"step": t.step, "ids": t.ids.tolist(), "forced": t.forced.astype(int).tolist(),
-                          "entropy_action": [round(float(x), 5) for x in t.entropy_action],
-                          "entropy_full": [round(float(x), 5) for x in t.entropy_full]} for t in traces[: trial.keep_traces]]
+                          "entropy_action": [_num(x) for x in t.entropy_action],
+                          "entropy_full": [_num(x) for x in t.entropy_full]} for t in traces[: trial.keep_traces]]
     out["timing"] = {"wall_s": round(wall_s, 3),
                      "decode_ms_median": float(np.median([t.total_ms for t in traces])) if traces else None}
     return out
+
+
+def _num(x: float) -> float | None:
+    """A trace statistic for JSON: rounded, and None (never 0) where it was not finite."""
+    x = float(x)
+    return round(x, 5) if np.isfinite(x) else None

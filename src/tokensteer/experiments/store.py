@@ -40,7 +40,14 @@ class RecordStore:
         return self.load()
 
     def load(self) -> list[dict[str, Any]]:
-        """The complete records; a last line cut short by a kill is dropped (and the file mended)."""
+        """The complete records; a last line cut short by a kill is dropped (and the file mended).
+        A published directory's `records.jsonl.gz` is read when there is no `records.jsonl`."""
+        packed = self.path.with_name(RECORDS + ".gz")
+        if not self.path.is_file() and packed.is_file():
+            import gzip
+
+            with gzip.open(packed, "rt") as f:
+                return [json.loads(line) for line in f if line.strip()]
         if not self.path.is_file():
             return []
         records, good = [], 0
