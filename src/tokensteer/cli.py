@@ -361,6 +361,7 @@ def eval_(
     magnitude: Annotated[float, typer.Option(help="Steering speed (m/s).")] = 1.0,
     steer_s: Annotated[float, typer.Option(help="Seconds of steering at the episode start.")] = 1.0,
     workers: Annotated[int, typer.Option(help="Parallel processes.")] = 1,
+    batch: Annotated[int, typer.Option(help="Episodes per worker in lockstep, their decodes batched: the same rows as one at a time, more episodes per core-hour (docs/batching.md).")] = 1,
     out: Annotated[Optional[Path], typer.Option(help="Directory for eval.json and episodes.jsonl.")] = None,
 ) -> None:
     """Run the embedded policy closed-loop in the sim: success, failure modes, picks, SIR, latency."""
@@ -372,7 +373,7 @@ def eval_(
                      tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()), language_seeds=language_seeds,
                      execute=execute, max_steps=max_steps, grammar=grammar, sampling="sample" if sample else "greedy",
                      temperature=temperature, top_p=top_p, sample_first=sample_first, sample_chunks=sample_chunks,
-                     w=w, b=b, rule=rule, magnitude=magnitude, steer_s=steer_s, workers=workers, out=out)
+                     w=w, b=b, rule=rule, magnitude=magnitude, steer_s=steer_s, workers=workers, batch=batch, out=out)
     typer.echo(json.dumps(evaluate(cfg, report=typer.echo)["results"], indent=2))
 
 

@@ -85,6 +85,35 @@ def test_rows_join_between_passes_and_leave_when_they_end():
         assert_same(alone(HashModel(VOCAB, end_bias=-20.0), r), out[k])
 
 
+def test_rows_join_a_running_batch_together_once_min_join_wait():
+    class Prefills(Looped):
+        sizes: list[int] = []
+
+        def prefill_batch(self, observations):
+            self.sizes.append(len(observations))
+            return super().prefill_batch(observations)
+
+    model = Prefills(HashModel(VOCAB, end_bias=-20.0))
+    batch = BatchDecoder(model, min_join=2)
+    reqs = fake_requests()
+    out = {}
+    first = batch.add(reqs[0])
+    out.update(batch.step())  # nothing runs: one waiting row starts alone
+    assert batch.running == 1 and model.sizes == [1]
+    keys = [first, batch.add(reqs[1])]
+    out.update(batch.step())
+    assert model.sizes == [1] and batch.running + len(out) == 1  # one waits: it does not join yet
+    keys.append(batch.add(reqs[2]))
+    out.update(batch.step())
+    assert model.sizes == [1, 2]  # two wait: they join together, in one prefill
+    while len(batch):
+        out.update(batch.step())
+    for k, r in zip(keys, reqs[:3], strict=True):
+        assert_same(alone(HashModel(VOCAB, end_bias=-20.0), r), out[k])
+    with pytest.raises(ValueError, match="min_join"):
+        BatchDecoder(model, min_join=0)
+
+
 def test_a_bad_request_raises_on_add_and_changes_nothing():
     batch = BatchDecoder(HashModel(VOCAB))
     with pytest.raises(IndexError):

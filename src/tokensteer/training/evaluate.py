@@ -60,12 +60,17 @@ class EvalConfig:
     image_size: int | None = None
     """Square camera resolution; default: the checkpoint's own (`image_resolution`), else 64."""
     workers: int = 1
+    batch: int = 1
+    """Episodes each worker runs in lockstep, their decodes batched (`lockstep.py`); 1: one at a time.
+    An episode's result does not depend on it (the batched decode gives each row its own decode)."""
     out: Path | None = None
     """Where to write eval.json (and per-episode rows)."""
 
     def __post_init__(self) -> None:
         if self.execute < 1:  # its upper bound is the policy's horizon, checked when the policy loads
             raise ValueError("execute must be at least 1")
+        if self.batch < 1 or self.workers < 1:
+            raise ValueError("batch and workers must be at least 1")
         if self.sampling not in ("greedy", "sample"):
             raise ValueError("sampling must be greedy or sample")
         from tokensteer_proto.messages import SteeringRule
@@ -124,13 +129,15 @@ class Runner:
         """The engine's grammar constraint, None with `--no-grammar`."""
         return self.engine.grammar if self.engine.constrained else None
 
-    def env(self, task: str):
+    def env(self, task: str, slot: int = 0):
+        """The env of `task` for lockstep slot `slot` (slot 0: `envs[task]`), made once."""
         from tokensteer_sim.env import SimEnv
 
-        if task not in self.envs:
+        key = task if slot == 0 else (task, slot)
+        if key not in self.envs:
             side = self.cfg.image_size or (self.engine.image_size or (64, 64))[0]
-            self.envs[task] = SimEnv(task, side, side, render=True)
-        return self.envs[task]
+            self.envs[key] = SimEnv(task, side, side, render=True)
+        return self.envs[key]
 
     def observation(self, env, frame, step: int):
         from tokensteer_proto.messages import Observation
@@ -149,66 +156,105 @@ class Runner:
     def steering(self, steer: str | None, step: int) -> bool:
         return steer is not None and step / CONTROL_HZ < self.cfg.steer_s
 
-    def infer(self, env, frame, step: int, steer: str | None, chunk_index: int, sampling):
-        """One decode at `step` of an episode: steered toward the block in direction `steer` while
+    def request(self, env, frame, step: int, steer: str | None, chunk_index: int, sampling):
+        """The decode at `step` of an episode: steered toward the block in direction `steer` while
         `step` is within the first `steer_s` seconds (the paper's protocol), free otherwise."""
         steering = self.steering(steer, step)
         ids = self.steering_ids(steer, env) if steering else []
-        return self.engine.infer(self.observation(env, frame, step), ids, b=self.cfg.b if steering else 0,
-                                 w=self.cfg.w if steering else 0, chunk_index=chunk_index, rule=self.rule, sampling=sampling)
+        return self.engine.request(self.observation(env, frame, step), ids, b=self.cfg.b if steering else 0,
+                                   w=self.cfg.w if steering else 0, chunk_index=chunk_index, rule=self.rule, sampling=sampling)
+
+    def infer(self, env, frame, step: int, steer: str | None, chunk_index: int, sampling):
+        """`request`, decoded alone."""
+        return self.engine.run(self.request(env, frame, step, steer, chunk_index, sampling))
+
+    def start(self, task: str, seed: int, instruction: str | None = None, steer: str | None = None,
+              prelude: Callable[[Any], Any] | None = None, slot: int = 0) -> "Episode":
+        """An episode on the env of `slot`, reset to `seed`, ready for its first decode."""
+        return Episode(self, self.env(task, slot), task, seed, instruction, steer, prelude)
 
     def episode(self, task: str, seed: int, instruction: str | None = None, steer: str | None = None,
                 prelude: Callable[[Any], Any] | None = None) -> dict[str, Any]:
         """One closed-loop episode; `prelude(env) -> frame`, if given, moves the robot after the reset
         (e.g. a scripted displacement) and the policy takes over from the frame it returns."""
+        ep = self.start(task, seed, instruction, steer, prelude)
+        while (req := ep.request()) is not None:
+            ep.advance(self.engine.run(req))
+        return ep.result()
+
+
+class Episode:
+    """One closed-loop episode as steps a caller drives: `request()` the next decode (None once the
+    episode is over), `advance(inference)` runs its chunk; `result()` is the episode's row. One at a
+    time (`Runner.episode`) or many in lockstep against one batched decode (`lockstep.py`): the same
+    row either way."""
+
+    def __init__(self, runner: Runner, env, task: str, seed: int, instruction: str | None, steer: str | None,
+                 prelude: Callable[[Any], Any] | None) -> None:
         from tokensteer_policy.decoder import GREEDY, Sampling
 
-        cfg = self.cfg
-        env = self.env(task)
-        frame = env.reset(seed, instruction)
-        sampling = (Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed, first=cfg.sample_first,
-                             chunks=cfg.sample_chunks) if cfg.sampling == "sample" else GREEDY)
-        targets = _targets(env)
-        rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in targets}
-        start_xy = {n: env.physics.data.body(n).xpos[:2].copy() for n in targets}
+        cfg = runner.cfg
+        self.runner, self.env, self.task, self.seed, self.steer = runner, env, task, seed, steer
+        self.frame = env.reset(seed, instruction)
+        self.sampling = (Sampling(cfg.sampling, cfg.temperature, cfg.top_p, seed=seed, first=cfg.sample_first,
+                                  chunks=cfg.sample_chunks) if cfg.sampling == "sample" else GREEDY)
+        self.targets = _targets(env)
+        self.rest_z = {n: float(env.physics.data.body(n).xpos[2]) for n in self.targets}
+        self.start_xy = {n: env.physics.data.body(n).xpos[:2].copy() for n in self.targets}
         if prelude is not None:
-            frame = prelude(env)
-        reached = False
-        tally = Tally()
-        t0 = time.perf_counter()
-        step = 0
-        success = False
-        max_steps = cfg.max_steps or env.task.max_steps
-        while step < max_steps:
-            steered = self.steering(steer, step)
-            inference = self.infer(env, frame, step, steer, tally.chunks, sampling)
-            r, dec = inference.result, inference.chunk
-            tally.decoded(r, steered)
-            if not dec.valid:
-                tally.invalid[dec.reason] += 1
-                frame = env.step(None)
-                step += 1
-                continue
-            for a in dec.actions[: cfg.execute]:
-                tally.clipped += int(np.any(np.abs(a) > 1.0))
-                frame = env.step(np.clip(a, -1.0, 1.0))
-                step += 1
-                reached = reached or _near(env, targets)
-                if env.success():
-                    success = True
-                    break
-            if success:
+            self.frame = prelude(env)
+        self.reached = self.success = False
+        self.tally = Tally()
+        self.t0 = time.perf_counter()
+        self.step = 0
+        self.max_steps = cfg.max_steps or env.task.max_steps
+        self._steered = False
+
+    @property
+    def done(self) -> bool:
+        return self.success or self.step >= self.max_steps
+
+    def request(self):
+        """The next decode (a `DecodeRequest`), or None when the episode is over."""
+        if self.done:
+            return None
+        self._steered = self.runner.steering(self.steer, self.step)
+        return self.runner.request(self.env, self.frame, self.step, self.steer, self.tally.chunks, self.sampling)
+
+    def advance(self, inference) -> None:
+        """Run the decoded chunk's first `execute` actions (clipped), or hold one step if it is invalid.
+        Cameras render only for the frame the next decode reads (after the chunk's last action)."""
+        env, cfg = self.env, self.runner.cfg
+        r, dec = inference.result, inference.chunk
+        self.tally.decoded(r, self._steered)
+        if not dec.valid:
+            self.tally.invalid[dec.reason] += 1
+            self.frame = env.step(None)
+            self.step += 1
+            return
+        actions = dec.actions[: cfg.execute]
+        for j, a in enumerate(actions):
+            self.tally.clipped += int(np.any(np.abs(a) > 1.0))
+            self.frame = env.step(np.clip(a, -1.0, 1.0), render=j == len(actions) - 1)
+            self.step += 1
+            self.reached = self.reached or _near(env, self.targets)
+            if env.success():
+                self.success = True
                 break
-        wall = time.perf_counter() - t0
+
+    def result(self) -> dict[str, Any]:
+        """The episode's row (what `summarise` reads)."""
+        env, tally, steer = self.env, self.tally, self.steer
+        wall = time.perf_counter() - self.t0
         info = env.info()
         picked = info.get("picked")
-        mode = failure_mode(env, success, reached, targets, rest_z, tally)
-        return {"task": task, "seed": seed, "instruction": env.instruction, "steer": steer, "success": success,
-                "mode": mode, "progress": env.progress(), "steps": step, "picked": picked, "picked_direction": _direction_of(env, picked),
+        mode = failure_mode(env, self.success, self.reached, self.targets, self.rest_z, tally)
+        return {"task": self.task, "seed": self.seed, "instruction": env.instruction, "steer": steer, "success": self.success,
+                "mode": mode, "progress": env.progress(), "steps": self.step, "picked": picked, "picked_direction": _direction_of(env, picked),
                 "target": info.get("target"), "pick_path_efficiency": info.get("pick_path_efficiency"), "chunks": tally.chunks,
                 "invalid": dict(tally.invalid), "clipped_actions": tally.clipped, "decode_ms": tally.decode_ms,
                 "tokens": tally.tokens, "steered_tokens": tally.steered_tokens, "steered_chunks": tally.steered_chunks,
-                "overshoot": _overshoot(env, steer, start_xy), "wall_s": wall}
+                "overshoot": _overshoot(env, steer, self.start_xy), "wall_s": wall}
 
 
 @dataclass
@@ -356,7 +402,17 @@ def evaluate(cfg: EvalConfig, report=print) -> dict:
     todo = jobs(cfg)
     rows = []
     t0 = time.perf_counter()
-    if cfg.workers > 1:
+    if cfg.batch > 1:
+        from .lockstep import evaluate_lockstep
+
+        done: list[dict] = []
+
+        def on_row(_i: int, row: dict) -> None:
+            done.append(row)
+            _progress(report, done, len(todo), t0)
+
+        rows = evaluate_lockstep(cfg, todo, on_row)
+    elif cfg.workers > 1:
         with ProcessPoolExecutor(cfg.workers) as pool:
             for r in pool.map(_job, todo):
                 rows.append(r)
@@ -365,8 +421,14 @@ def evaluate(cfg: EvalConfig, report=print) -> dict:
         for j in todo:
             rows.append(_job(j))
             _progress(report, rows, len(todo), t0)
+    wall = time.perf_counter() - t0
+    results = summarise(rows)
+    if cfg.batch > 1:  # lockstep episodes overlap: their own wall times add up to batch x the run's
+        steps = sum(r["steps"] for r in rows)
+        results["latency"]["real_time_factor"] = (steps / CONTROL_HZ) / max(wall * cfg.workers, 1e-9)
     summary = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
-               "results": summarise(rows), "wall_s": round(time.perf_counter() - t0, 1)}
+               "results": results, "wall_s": round(wall, 1),
+               "episodes_per_core_hour": round(len(rows) / max(wall * cfg.workers, 1e-9) * 3600, 1)}
     if cfg.out:
         Path(cfg.out).mkdir(parents=True, exist_ok=True)
         (Path(cfg.out) / "eval.json").write_text(json.dumps(summary, indent=2))
@@ -378,5 +440,7 @@ def evaluate(cfg: EvalConfig, report=print) -> dict:
 
 def _progress(report, rows, total, t0) -> None:
     r = rows[-1]
+    elapsed = time.perf_counter() - t0
     report(f"[eval] {len(rows)}/{total} {r['task']} seed {r['seed']} steer={r['steer']} -> {r['mode']} "
-           f"picked {r['picked_direction'] or r['picked']} ({r['steps']} steps, {time.perf_counter() - t0:.0f} s)")
+           f"picked {r['picked_direction'] or r['picked']} ({r['steps']} steps, {elapsed:.0f} s, "
+           f"{len(rows) / max(elapsed, 1e-9) * 3600:.0f} episodes/h)")

@@ -67,16 +67,22 @@ def batched(model: ActionTokenModel) -> BatchedActionTokenModel:
 class BatchDecoder:
     """Decodes that share model passes; rows join with `add` and come back from `step` as they end.
 
-    `step()` runs one model pass for every row waiting on one (the rows' pending tokens, a forced run
-    for some, one token for others), lets every row decide the positions it can, hands back the rows
-    that ended, and admits the rows added since (one batched prefill; at most `max_rows` in flight).
+    `step()` admits the rows added since the last step (one batched prefill; at most `max_rows` in
+    flight), runs one model pass for every row waiting on one (the rows' pending tokens: a forced run
+    for some, one token for others), lets every row decide the positions it can, and hands back the
+    rows that ended.
     """
 
-    def __init__(self, model: ActionTokenModel, max_rows: int | None = None) -> None:
+    def __init__(self, model: ActionTokenModel, max_rows: int | None = None, min_join: int = 1) -> None:
         if max_rows is not None and max_rows < 1:
             raise ValueError("max_rows must be >= 1 (or None for no bound)")
+        if min_join < 1:
+            raise ValueError("min_join must be >= 1")
         self.model = batched(model)
         self.max_rows = max_rows
+        self.min_join = min_join
+        """Rows join a running batch only once this many wait (they share one prefill); with no row
+        running, any waiting row starts."""
         self._state: Any = None
         self._rows: list[tuple[Hashable, _Row]] = []
         self._waiting: list[tuple[Hashable, _Row]] = []
@@ -100,8 +106,12 @@ class BatchDecoder:
         return len(self._rows)
 
     def step(self) -> list[tuple[Hashable, DecodeResult]]:
-        """One model pass for the batch, then admit the waiting rows; the decodes that ended."""
+        """Admit the rows added since the last step (one batched prefill), run one model pass for every
+        row waiting on one, and hand back the decodes that ended."""
         done: list[tuple[Hashable, DecodeResult]] = []
+        room = self.max_rows is None or len(self._rows) < self.max_rows
+        if self._waiting and room and (not self._rows or len(self._waiting) >= self.min_join):
+            self._admit(done)
         if self._rows:
             runs = [row.feed.due(row.completion) for _, row in self._rows]
             outs = self.model.extend_batch(self._state, runs)
@@ -109,8 +119,6 @@ class BatchDecoder:
                 if run:
                     row.feed.fed(out)
             self._advance(0, done)
-        if self._waiting and (self.max_rows is None or len(self._rows) < self.max_rows):
-            self._admit(done)
         return done
 
     def _admit(self, done: list[tuple[Hashable, DecodeResult]]) -> None:

@@ -18,7 +18,8 @@ from tokensteer_proto.messages import NormStats, SteeringRule
 from tokensteer_proto.normalize import Normalizer
 
 from .action_codec import ActionCodec, Decoded
-from .decoder import DecodeResult, Sampling, decode
+from .batch import decode_batch
+from .decoder import DecodeRequest, DecodeResult, Sampling, decode
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from .steering import TokenCoefficients
@@ -124,18 +125,34 @@ class PolicyEngine:
     def action_dim(self) -> int:
         return self.codec.action_dim
 
+    def request(self, observation: Any, steering_ids: Sequence[int] = (), b: int = 0, w: int = 0,
+                chunk_index: int = 0, rule: SteeringRule | None = None, sampling: Sampling | None = None) -> DecodeRequest:
+        """The decode of the episode's `chunk_index`-th chunk, steered by `rule` (default: the fixed
+        window), sampled by `sampling` (default: the engine's), with the engine's constraint and bounds."""
+        sampling = self.sampling if sampling is None else sampling
+        return DecodeRequest(observation, steering_ids, b=b, w=w, sampling=sampling.for_chunk(chunk_index),
+                             max_len=self.max_len, constraint=self.grammar if self.constrained else None,
+                             force_prefix=self.constrained or None, rule=rule, coefficients=self.coefficients)
+
     def infer(self, observation: Any, steering_ids: Sequence[int] = (), b: int = 0, w: int = 0,
               chunk_index: int = 0, rule: SteeringRule | None = None, sampling: Sampling | None = None) -> Inference:
-        """One decode (the episode's `chunk_index`-th), steered by `rule` (default: the fixed window),
-        sampled by `sampling` (default: the engine's); the chunk is un-normalised only when it decodes
-        strictly to H x D."""
-        sampling = self.sampling if sampling is None else sampling
-        r = decode(self.model, observation, steering_ids, b=b, w=w, sampling=sampling.for_chunk(chunk_index),
-                   max_len=self.max_len, constraint=self.grammar if self.constrained else None,
-                   force_prefix=self.constrained or None, rule=rule, coefficients=self.coefficients)
+        """One decode (`request`'s arguments); the chunk is un-normalised only when it decodes strictly to H x D."""
+        return self.run(self.request(observation, steering_ids, b, w, chunk_index, rule, sampling))
+
+    def run(self, r: DecodeRequest) -> Inference:
+        """One decode of a request (from `request`), alone."""
+        return self.chunk(decode(self.model, r.observation, r.steering_ids, r.b, r.w, r.sampling, r.max_len, r.constraint,
+                                 r.force_prefix, r.top_k, r.keep_logits, r.rule, r.coefficients))
+
+    def infer_batch(self, requests: Sequence[DecodeRequest]) -> list[Inference]:
+        """Many decodes (from `request`) sharing the model's passes (`batch.decode_batch`); each the
+        `Inference` that `infer` gives for it alone."""
+        return [self.chunk(r) for r in decode_batch(self.model, requests)]
+
+    def chunk(self, r: DecodeResult) -> Inference:
+        """A decode and its chunk (strict: un-normalised only when well formed and exactly H x D)."""
         ok, reason = r.well_formed
-        chunk = self.codec.decode(r.action_fast_ids) if ok else Decoded(False, reason)
-        return Inference(r, chunk)
+        return Inference(r, self.codec.decode(r.action_fast_ids) if ok else Decoded(False, reason))
 
     @classmethod
     def from_settings(cls, s: PolicySettings) -> PolicyEngine:

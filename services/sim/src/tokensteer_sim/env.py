@@ -1,7 +1,9 @@
 """The environment: one task's compiled scene, its physics, cameras and the per-step protocol.
 
 `SimEnv(task).reset(seed)` places the task's objects deterministically from the seed;
-`step(action)` executes one checked 8-D action for one 15 Hz control period.
+`step(action)` executes one checked 8-D action for one 15 Hz control period. Rendering never
+changes the physics, so a caller renders only the frames it reads (`render=False` otherwise): the
+frames it does read are the same, bit for bit (`tests/test_render_on_demand.py`).
 """
 
 from __future__ import annotations
@@ -45,14 +47,15 @@ class SimEnv:
         self.seed = 0
         self.rng = np.random.default_rng(0)
 
-    def reset(self, seed: int, instruction: str | None = None) -> Frame:
-        """Start an episode: robot at home, objects placed from `seed` (raises TaskError on a bad instruction)."""
+    def reset(self, seed: int, instruction: str | None = None, render: bool = True) -> Frame:
+        """Start an episode: robot at home, objects placed from `seed` (raises TaskError on a bad
+        instruction); `render=False` returns the frame without images (nobody reads them)."""
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.physics.reset()
         self.task.reset(self.physics, self.rng, instruction)
         self.step_count = 0
-        return self.frame()
+        return self.frame(render)
 
     def step(self, action: np.ndarray | None, hold: bool = False, render: bool = True) -> Frame:
         """One control step; `hold=True` (or action None) holds the arm still; `render=False`

@@ -6,6 +6,8 @@ no valid fresh chunk (late, missing, invalid, or failing the action checks) the 
 joint velocity, gripper as it was. A chunk is never executed twice and a late reply is dropped.
 With `interrupt_on_steering`, a change of the steering command cuts the open-loop chunk short
 (`interrupt.py`). For viewers it publishes the scene and both cameras at `view_hz` (`viewdata.py`).
+The cameras render only what is read: the observation of each query, the recorder's frames, and
+the view at its own rate; never the control steps in between.
 """
 
 from __future__ import annotations
@@ -140,7 +142,7 @@ class SimService(Service):
         if self.episode is not None:
             self._end("stopped", {"reason": "reset command"})
         env = self._env_for(task)
-        env.reset(cmd.seed, cmd.instruction)
+        env.reset(cmd.seed, cmd.instruction, render=False)
         self._publish_state(None)
         self._publish_view(None)
         return self.message(EpisodeEvent, episode_id="none", kind="stopped", task=task, seed=cmd.seed,
@@ -181,7 +183,7 @@ class SimService(Service):
             self._end("stopped", {"reason": "a new episode was started"})
         width, height = self.settings.camera_size(spec)
         env = self._env_for(cmd.task, (width, height))
-        env.reset(cmd.seed, cmd.instruction)  # TaskError (bad instruction) -> error reply, nothing starts
+        env.reset(cmd.seed, cmd.instruction, render=False)  # TaskError (bad instruction) -> error reply, nothing starts
         self.sim_time.start_episode()
         self._episodes += 1
         episode_id = f"{cmd.task}-s{cmd.seed}-{int(time.time())}-{self._episodes}"[:64]
@@ -365,7 +367,7 @@ class SimService(Service):
             else:
                 ext, wrist = env.cameras.both(env.physics.data)
             ep.first_images = None
-        env.step(action, hold=hold)
+        env.step(action, hold=hold, render=False)  # cameras render only when read: an observation, a recorded frame, the view
         self.sim_time.step()
         executed = np.r_[env.physics.last_velocity_cmd, env.physics.gripper_cmd]
         chunk = ep.chunk

@@ -1,0 +1,105 @@
+"""Episodes in lockstep: K episodes of one worker share every decode (`tokensteer eval --batch K`).
+
+Every live episode has one decode in a shared `BatchDecoder` (each row its own decode: the same
+result as alone). As soon as an episode's decode ends it runs its chunk (`Episode.advance`) and its
+next decode joins the running batch at the next pass (iteration-level batching, as vLLM's
+scheduler), so no episode waits for the longest decode of a round and the batch stays at K rows; a
+slot whose episode ends takes the next job at once, until the jobs run out. An episode's row is the
+one `Runner.episode` gives for it (`tests/test_eval_lockstep.py`).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, Callable, Sequence
+
+from tokensteer_policy.batch import BatchDecoder
+
+from .evaluate import EvalConfig, Episode, Runner
+
+Job = tuple  # (cfg, task, seed, instruction, steer), as `evaluate.jobs` makes them
+
+
+def run_lockstep(runner: Runner, jobs: Sequence[Job], k: int, on_row: Callable[[int, dict[str, Any]], None] | None = None,
+                 min_join: int | None = None) -> list[dict[str, Any]]:
+    """Run `jobs` at most `k` at a time, every decode in one `BatchDecoder`; rows in the jobs' order
+    (`on_row(index, row)` as each episode ends). `min_join`: decodes that join the running batch
+    together (they share one prefill; default `default_join(k)`); k: rounds, every episode's decode
+    starting together."""
+    if k < 1:
+        raise ValueError("k must be at least 1")
+    engine = runner.engine
+    batch = BatchDecoder(engine.model, min_join=default_join(k) if min_join is None else min_join)
+    queue = deque(enumerate(jobs))
+    slots: dict[int, tuple[int, Episode]] = {}
+    rows: list[dict[str, Any] | None] = [None] * len(jobs)
+
+    def next_decode(s: int, i: int, ep: Episode) -> None:
+        """Queue the episode's next decode in its slot, or end it and start the slot's next job."""
+        while (req := ep.request()) is None:
+            rows[i] = ep.result()
+            if on_row is not None:
+                on_row(i, rows[i])
+            if not queue:
+                slots.pop(s, None)
+                return
+            i, (_, task, seed, instruction, steer) = queue.popleft()
+            ep = runner.start(task, seed, instruction, steer, slot=s)
+        slots[s] = (i, ep)
+        batch.add(req, key=s)
+
+    for s in range(min(k, len(jobs))):
+        i, (_, task, seed, instruction, steer) = queue.popleft()
+        next_decode(s, i, runner.start(task, seed, instruction, steer, slot=s))
+    while len(batch):
+        for s, result in batch.step():
+            i, ep = slots[s]
+            ep.advance(engine.chunk(result))
+            next_decode(s, i, ep)
+    return rows  # type: ignore[return-value]
+
+
+def default_join(k: int) -> int:
+    """How many decodes join a running batch together, for K episodes (measured in
+    `benchmarks/bench_eval_batch.py`)."""
+    return max(1, k // 2)
+
+
+_RUNNER: Runner | None = None
+
+
+def _worker(cfg: EvalConfig, jobs: list[tuple[int, Job]], done: Any) -> None:
+    """A pool worker: its share of the jobs in lockstep, each row put on `done` as `(index, row)`."""
+    global _RUNNER
+    if _RUNNER is None:
+        _RUNNER = Runner(cfg)
+    index = [i for i, _ in jobs]
+    run_lockstep(_RUNNER, [j for _, j in jobs], cfg.batch, lambda n, row: done.put((index[n], row)))
+
+
+def evaluate_lockstep(cfg: EvalConfig, jobs: Sequence[Job], on_row: Callable[[int, dict[str, Any]], None]) -> list[dict[str, Any]]:
+    """Every job, `cfg.batch` in lockstep per worker (`cfg.workers` processes, the jobs dealt out in
+    turn so each gets a mix); rows in the jobs' order, `on_row(index, row)` as each ends."""
+    if cfg.workers == 1:
+        return run_lockstep(Runner(cfg), jobs, cfg.batch, on_row)
+    rows: list[dict[str, Any] | None] = [None] * len(jobs)
+    shares = [[(i, j) for i, j in enumerate(jobs)][w :: cfg.workers] for w in range(cfg.workers)]
+    with multiprocessing.Manager() as manager, ProcessPoolExecutor(cfg.workers) as pool:
+        done = manager.Queue()
+        futures = [pool.submit(_worker, cfg, share, done) for share in shares if share]
+        for _ in range(len(jobs)):
+            while True:
+                try:
+                    i, row = done.get(timeout=5.0)
+                    break
+                except Exception:  # queue.Empty: a worker that died must not leave us waiting forever
+                    failed = [f for f in futures if f.done() and f.exception() is not None]
+                    if failed:
+                        raise failed[0].exception()
+            rows[i] = row
+            on_row(i, row)
+        for f in futures:
+            f.result()
+    return rows  # type: ignore[return-value]
