@@ -35,11 +35,11 @@ def rec(key: str, tags: dict, *, task: str = "block_bowl", seed: int = 0, succes
     return r
 
 
-def sweep(label: str, axis: str, value: int, picks: dict[str, list[bool]], efficiency: float = 0.6) -> list[dict]:
-    """Window/start-index records: picks[direction][i] says whether seed i picked the steered block."""
+def sweep(label: str, axis: str, value: int, picks: dict[str, list[bool]], efficiency: float = 0.6, base: int = 0) -> list[dict]:
+    """Window/start-index records: picks[direction][i] says whether seed base + i picked the steered block."""
     out = []
     for d, hits in picks.items():
-        for i, hit in enumerate(hits):
+        for i, hit in enumerate(hits, start=base):
             picked = d if hit else OTHER[d]
             out.append(rec(f"{label}/{d}/s{i}", {"condition": label, "direction": d, "w": value if axis == "w" else 2,
                                                   "b": value if axis == "b" else 0}, seed=i, success=True,
@@ -92,7 +92,7 @@ def test_exact_tests_give_their_textbook_p_values():
         stats.mcnemar([True], [True, False])
 
 
-def test_the_trend_test_is_exact_cochran_armitage_for_rates():
+def test_the_trend_test_is_cochran_armitage_for_rates():
     t = stats.trend([0, 0, 1, 1], [1, 1, 0, 0])
     assert "Cochran-Armitage" in t.name and t.statistic == pytest.approx(-1.0)
     assert t.p == pytest.approx(1 / 3)  # 2 of the 6 arrangements are as extreme
@@ -104,6 +104,22 @@ def test_the_trend_test_is_exact_cochran_armitage_for_rates():
     assert falling.significant and falling.statistic < 0
     assert stats.trend_words("SIR", "b", falling, stats.proportion(15, 16), stats.proportion(2, 16)).startswith("SIR falls with b")
     assert "linear trend" in stats.trend([1, 2, 3, 4], [0.9, 0.7, 0.6, 0.2]).name
+
+
+def test_the_trend_test_agrees_with_the_textbook_cochran_armitage():
+    """Past 7 trials the permutation p is Monte Carlo: it must match the asymptotic Cochran-Armitage
+    test, chi2 = N r^2 on 1 df (the conditional variance), on a table large enough for both."""
+    from scipy.stats import norm
+
+    b = [0] * 40 + [1] * 40 + [2] * 40 + [3] * 40
+    hits = [1] * 30 + [0] * 10 + [1] * 26 + [0] * 14 + [1] * 22 + [0] * 18 + [1] * 19 + [0] * 21
+    x, y = np.asarray(b, float), np.asarray(hits, float)
+    n, k = len(y), y.sum()
+    t_stat = float(np.sum(y * (x - x.mean())))
+    var = k * (n - k) / n * np.sum((x - x.mean()) ** 2) / n
+    p_textbook = 2 * norm.sf(abs(t_stat) / math.sqrt(var))  # Armitage (1955), conditional on the totals
+    got = stats.trend(b, hits)
+    assert got.statistic < 0 and got.p == pytest.approx(p_textbook, abs=0.004)
 
 
 # ----- the metrics as the paper defines them ------------------------------------------------
@@ -305,6 +321,30 @@ def test_resume_refuses_any_setting_that_shapes_a_trial(tmp_path):
             store.open(other, checked=checked)
 
 
+def test_the_reproduce_line_parses_back_to_the_same_run(tmp_path, monkeypatch):
+    """The Reproduce line, run through the real command line, asks for the same trials and deployment."""
+    import shlex
+
+    from typer.testing import CliRunner
+
+    from tokensteer.cli import app
+    from tokensteer.client import Sampling
+    from tokensteer.experiments import run as run_module
+    from tokensteer.experiments.base import Condition
+    from tokensteer.experiments.run import command_line
+
+    params = Params(trials=3, seed_base=5, max_steps=240, paper=True,
+                    conditions=(Condition.parse("soft w2:window_width=2,rule=soft:beta=2;sigma=4"),))
+    options = DeploymentOptions(execute=8, sampling=Sampling("sample", first=2, chunks=1, seed=0))
+    line = command_line("window", params, options)
+    asked = {}
+    monkeypatch.setattr(run_module, "run_experiments", lambda name, p, o, out, **kw: asked.update(name=name, params=p, options=o) or {})
+    result = CliRunner().invoke(app, shlex.split(line)[1:] + ["--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert asked["name"] == "window" and asked["params"] == params
+    assert (asked["options"].execute, asked["options"].sampling) == (8, options.sampling)
+
+
 def test_a_report_is_made_again_from_its_records_alone(tmp_path):
     exp = make_experiment("window", Params(trials=4))
     policy = {"directory": "embedded (shipped)", "weights_sha256": "abc", "spec_version": "s", "execute_steps": 4, "image_size": [64, 64]}
@@ -312,7 +352,8 @@ def test_a_report_is_made_again_from_its_records_alone(tmp_path):
     where = tmp_path / "window"
     where.mkdir()
     (where / "run.json").write_text(json.dumps(setting))
-    records = [r for w in (1, 2, 4, 6) for r in sweep(f"w{w}", "w", w, {d: [w > 1] * 4 for d in DIRECTIONS})]
+    records = [r for w in (1, 2, 4, 6) for r in sweep(f"w{w}", "w", w, {d: [w > 1] * 4 for d in DIRECTIONS}, base=10_000)]
+    assert [r["key"] for r in records] == [t.key for t in exp.trials()]  # the plan's trials, as a run records them
     (where / RECORDS).write_text("".join(json.dumps(r) + "\n" for r in records))
     first = write_report(exp, setting, records, where)
     assert regenerate(tmp_path) == [where / "report.md", tmp_path / "report.md"]
@@ -326,3 +367,7 @@ def test_a_report_is_made_again_from_its_records_alone(tmp_path):
     assert regenerate(where) == [where / "report.md"] and first in (where / "report.md").read_text()
     with pytest.raises(FileNotFoundError):
         regenerate(tmp_path / "nothing")
+    fewer = setting_of(make_experiment("window", Params(trials=2)), policy, DeploymentOptions(), "tokensteer experiment window --trials 2")
+    (where / "run.json").write_text(json.dumps(fewer))  # resumed with fewer trials: the plan's records are reported
+    regenerate(where)
+    assert "| w2 | 8 |" in (where / "report.md").read_text()

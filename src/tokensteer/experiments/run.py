@@ -63,7 +63,8 @@ def command_line(name: str, params: Params, options: DeploymentOptions) -> str:
         if value is not None:
             args += [flag, str(value)]
     for c in params.conditions:
-        fields = ",".join(f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in c.control.items() if k != "enabled")
+        fields = ",".join(f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in c.control.items()
+                          if not (k == "enabled" and v is True))  # `Condition.parse`'s default
         args += ["--condition", f"{c.label}:{fields}"]
     s = options.sampling
     if s is not None:
@@ -112,7 +113,7 @@ def run_experiments(name: str, params: Params, options: DeploymentOptions, out: 
                     bar.set_postfix_str(f"{trial.key}: {rec['end']}", refresh=False)
                     bar.update()
                 bar.close()
-                records = [done[t.key] for t in trials if t.key in done]
+                records = planned(trials, done)
                 sections.append((exp, setting, records, write_report(exp, setting, records, where)))
                 summary["experiments"][exp.name] = {"trials": len(records), "report": str(where / "report.md")}
         finally:
@@ -135,6 +136,13 @@ def _attempt(runner: TrialRunner, trial: Any, report: Callable[[str], None]) -> 
                 raise
             report(f"{exc}; running {trial.key} once more")
     raise AssertionError("unreachable")
+
+
+def planned(trials: list[Any], done: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The records of the planned trials that are done, in the plan's order: what a report is made
+    of, whether it is written after a run or again from the records (a directory resumed with fewer
+    trials keeps the others' records, and reports the plan's)."""
+    return [done[t.key] for t in trials if t.key in done]
 
 
 def write_report(exp: Experiment, setting: dict[str, Any], records: list[dict[str, Any]], where: Path) -> str:
@@ -171,7 +179,7 @@ def regenerate(root: Path) -> list[Path]:
     for where in dirs:
         setting = json.loads((where / RUN).read_text())
         exp = make_experiment(setting["experiment"], Params.from_description(setting.get("params", {})))
-        records = RecordStore(where).load()
+        records = planned(exp.trials(), {r["key"]: r for r in RecordStore(where).load()})
         sections.append((exp, setting, records, write_report(exp, setting, records, where)))
     written = [d / "report.md" for d in dirs]
     if dirs != [root]:
@@ -201,7 +209,7 @@ def header(title: str, setting: dict[str, Any], records: list[dict[str, Any]], w
         ["trials", f"{len(records)} ({setting['trials_per_cell']} {setting['cell']}), seeds from {setting['seed_base']}, "
                    f"episode limits (steps at 15 Hz): {limits}" if "cell" in setting
                    else f"{len(records)} (each experiment's section says how they were drawn)"],
-        ["code", f"tokensteer {setting.get('code', 'unknown')} (when the run started); report written by {git_version()}"],
+        ["code", f"tokensteer {setting.get('code', 'unknown')} (at the run's latest start); report written by {git_version()}"],
         ["date", datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")],
         ["time", f"{sim_s:.0f} s of sim time in {trial_wall:.0f} s of trials ({sim_s / max(trial_wall, 1e-9):.2f}× real time)"
                  + (f"; {wall_s:.0f} s wall for the command" if wall_s is not None else "")],

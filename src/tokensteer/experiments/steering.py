@@ -198,8 +198,9 @@ class WindowExperiment(SteeringSweep):
         own = dict(self.own(groups))
         if 1 in own and 2 in own:
             pairs = pair(own[1], own[2], "seed", "direction")
-            t = stats.mcnemar([metrics.sir_pick(a) for a, _ in pairs], [metrics.sir_pick(b) for _, b in pairs])
-            verb = ("is higher than" if t.statistic > 0 else "is lower than") if t.significant else "is not shown to differ from"
+            at1, at2 = [metrics.sir_pick(a) for a, _ in pairs], [metrics.sir_pick(b) for _, b in pairs]
+            t = stats.mcnemar(at1, at2)
+            verb = ("is higher than" if sum(at2) > sum(at1) else "is lower than") if t.significant else "is not shown to differ from"
             lines.append(f"SIR at w = 2 {verb} SIR at w = 1 ({summary(own[1])['sir'].cell()} → "
                          f"{summary(own[2])['sir'].cell()}; paired by direction and seed, {t.cell()}; the paper: 0.38 → 1.00)")
         if len(own) >= 2:
