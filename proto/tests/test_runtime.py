@@ -207,3 +207,47 @@ def test_a_latest_wins_inbox_counts_every_message_replaced_before_anyone_read_it
     inbox.push(intent(4))
     inbox.decode_pending()
     assert counters.snapshot()["superseded"] == 2 and inbox.latest().seq == 4
+
+
+class Deferred(Service):
+    """Answers an intent query later: on the second query, both (the second first); a refusal at once."""
+
+    name = "deferred"
+
+    def setup(self) -> None:
+        self.held: list = []
+        self.serve(self.keys.policy_spec, DirectionIntent, self.on_query, deferred=True)
+
+    def on_query(self, msg: DirectionIntent, pending) -> None:
+        if msg.source == "refuse":
+            raise IntentError("refused on purpose")
+        self.held.append((msg, pending))
+        self.wake_in(0.01)
+
+    def poll(self) -> None:
+        if len(self.held) == 2:
+            for msg, pending in reversed(self.held):
+                pending.reply(self.message(PolicySpec, spec_version=msg.source, horizon=10, action_dim=8, normalization="quantile",
+                                           stats=NormStats(q01=-np.ones(8), q99=np.ones(8)), tokenizer_files={}))
+                pending.fail(IntentError("a second answer is ignored"))
+            self.held.clear()
+
+
+def test_a_deferred_query_is_answered_when_the_service_replies_and_a_refusal_at_once():
+    ns = unique_namespace()
+    with Deferred(peer_settings(ns, "a")) as svc:
+        with zenoh.open(ZenohSettings(connect=svc.listen_locators()).to_config()) as client:
+            def ask(source: str):
+                return client.get(svc.keys.policy_spec, payload=codec.encode(DirectionIntent.now("t", 1, active=False, source=source)),
+                                  timeout=5.0)
+            refused = next(iter(ask("refuse")))
+            assert refused.ok is None and refused.err.payload.to_bytes().decode() == "IntentError: refused on purpose"
+            first = ask("first")
+            time.sleep(0.2)
+            assert len(svc.held) == 1  # held, not answered
+            second = ask("second")
+            got = [codec.decode(next(iter(h)).ok.payload.to_bytes(), PolicySpec).spec_version for h in (first, second)]
+            assert got == ["first", "second"] and svc.counters.snapshot()["replies"] == 2
+    with pytest.raises(ValueError, match="takes a request"):
+        with Deferred(peer_settings(unique_namespace(), "b")) as bad:
+            bad.serve(bad.keys.policy_trace, None, bad.on_query, deferred=True)

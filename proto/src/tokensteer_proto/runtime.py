@@ -58,6 +58,29 @@ class BusyError(TokensteerError):
     """A service already holds as many queries as it queues; the new one is answered with this at once."""
 
 
+class Pending:
+    """A query a deferred handler (`Service.serve(..., deferred=True)`) answers later, on the
+    service thread: `reply(message)` or `fail(error)`, once; later calls do nothing."""
+
+    def __init__(self, service: "Service", query: zenoh.Query, arrived: float) -> None:
+        self._service, self._query = service, query
+        self.arrived = arrived
+        """When the query arrived (`time.monotonic()`)."""
+        self.answered = False
+
+    def reply(self, message: Message) -> None:
+        """Send the reply and end the query."""
+        if not self.answered:
+            self.answered = True
+            self._service._finish(self._query, message)
+
+    def fail(self, error: Exception) -> None:
+        """Send an error reply (`<ErrorType>: <text>`, counted as the runtime counts refusals) and end the query."""
+        if not self.answered:
+            self.answered = True
+            self._service._finish(self._query, error)
+
+
 class Counters:
     """Thread-safe monotonic counters, reported in every heartbeat."""
 
@@ -197,6 +220,8 @@ class Service:
         self._reject_logged: dict[str, float] = {}
         self._servers: dict[str, tuple[type[Message] | None, Callable[..., Message]]] = {}
         self._max_wait: dict[str, float] = {}
+        self._deferred: set[str] = set()
+        self._wake_at = float("inf")
         self._declared: list[Any] = []
         self._seq = 0
         self._started = time.monotonic()
@@ -222,6 +247,10 @@ class Service:
         """Wake the service loop now (safe from any thread): e.g. a worker thread queued work."""
         self._wake.set()
 
+    def wake_in(self, seconds: float) -> None:
+        """Wake the service loop within `seconds` (service thread): e.g. when a collection window closes."""
+        self._wake_at = min(self._wake_at, time.monotonic() + max(0.0, seconds))
+
     def subscribe(self, key: str, model: type[M], handler: Callable[[M], None] | None = None, *, fifo: bool = False) -> Inbox[M]:
         """Receive `model` messages on `key`; `handler` (if any) runs on the service thread."""
         inbox: Inbox[M] = Inbox(key, model, fifo, self.counters, self._reject, self._wake, self.clock)
@@ -229,16 +258,22 @@ class Service:
         self._declared.append(self._session().declare_subscriber(key, lambda s: inbox.push(s.payload.to_bytes())))
         return inbox
 
-    def serve(self, key: str, request_model: type[Message] | None, handler: Callable[..., Message], *,
-              max_wait_s: float | None = None) -> None:
+    def serve(self, key: str, request_model: type[Message] | None, handler: Callable[..., Message | None], *,
+              max_wait_s: float | None = None, deferred: bool = False) -> None:
         """Answer queries on `key`: `handler(request)` (or `handler()` when request_model is None).
 
         `max_wait_s`: a query that waited longer than this for its turn (the service was busy) is
         answered `StaleError` at once instead of being handled — its asker has moved on, and
-        handling it would only delay the queries behind it."""
+        handling it would only delay the queries behind it. `deferred`: `handler(request, pending)`
+        returns nothing and the service answers later through `pending` (a `Pending`), e.g. once
+        the batch the request joined has been decoded; a handler that raises is answered at once."""
         self._servers[key] = (request_model, handler)
         if max_wait_s is not None:
             self._max_wait[key] = max_wait_s
+        if deferred:
+            if request_model is None:
+                raise ValueError("a deferred queryable takes a request")
+            self._deferred.add(key)
         self._declared.append(self._session().declare_queryable(key, self._enqueue_query))
 
     def publish(self, key: str, message: Message) -> None:
@@ -440,6 +475,7 @@ class Service:
             self._dispatch()
             self._guard("poll", self.poll)
             deadline = min(next_beat, next_tick) if period is not None else next_beat
+            deadline, self._wake_at = min(deadline, self._wake_at), float("inf")
             timeout = max(0.0, deadline - time.monotonic())
             if self._wake.wait(timeout):
                 self._wake.clear()
@@ -491,19 +527,41 @@ class Service:
                     raise DecodeError(f"query on {key} needs a {request_model.TYPE} payload")
                 request = codec.decode(query.payload.to_bytes(), request_model)
                 self.counters.add("in")
+                if served in self._deferred:
+                    pending = Pending(self, query, arrived)
+                    try:
+                        handler(request, pending)
+                    except Exception as exc:
+                        pending.fail(exc)
+                    return  # `pending` ends the query
                 reply = handler(request)
-            query.reply(query.key_expr, codec.encode(reply))
-            self.counters.add("replies")
         except Exception as exc:
-            if isinstance(exc, DecodeError):
-                self._reject(key, exc)
-            elif isinstance(exc, TokensteerError):
-                self.counters.add("refused")
-                self.log.warning("refused", extra={"key": key, "reason": str(exc)[:300]})
-            else:
+            self._finish(query, exc)
+            return
+        self._finish(query, reply)
+
+    def _finish(self, query: zenoh.Query, answer: Message | Exception) -> None:
+        """Reply to a query (a message, or an error `<ErrorType>: <text>`: never silence) and end it."""
+        key = str(query.key_expr)
+        try:
+            if isinstance(answer, Exception):
+                if isinstance(answer, DecodeError):
+                    self._reject(key, answer)
+                elif isinstance(answer, TokensteerError):
+                    self.counters.add("refused")
+                    self.log.warning("refused", extra={"key": key, "reason": str(answer)[:300]})
+                else:
+                    self.counters.add("errors")
+                    self.log.error("handler failed", exc_info=answer, extra={"key": key})
+                self._reply_error(query, answer)
+                return
+            try:
+                query.reply(query.key_expr, codec.encode(answer))
+                self.counters.add("replies")
+            except Exception as exc:  # e.g. a reply that is not a valid message: an error reply instead
                 self.counters.add("errors")
-                self.log.exception("handler failed", extra={"key": key})
-            self._reply_error(query, exc)
+                self.log.exception("reply failed", extra={"key": key})
+                self._reply_error(query, exc)
         finally:
             query.drop()
 

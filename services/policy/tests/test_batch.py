@@ -114,6 +114,21 @@ def test_rows_join_a_running_batch_together_once_min_join_wait():
         BatchDecoder(model, min_join=0)
 
 
+def test_a_cancelled_row_leaves_and_the_others_are_untouched():
+    batch = BatchDecoder(HashModel(VOCAB, end_bias=-20.0))
+    reqs = fake_requests()
+    keys = [batch.add(r) for r in reqs[:4]]
+    out = dict(batch.step())
+    assert batch.running == 4 and batch.cancel(keys[1])  # running
+    late = batch.add(reqs[4])
+    assert batch.waiting == [late] and batch.cancel(late) and not batch.cancel(late)  # waiting; then unknown
+    while len(batch):
+        out.update(batch.step())
+    assert sorted(out) == [keys[0], keys[2], keys[3]]
+    for k in (0, 2, 3):
+        assert_same(alone(HashModel(VOCAB, end_bias=-20.0), reqs[k]), out[keys[k]])
+
+
 def test_a_bad_request_raises_on_add_and_changes_nothing():
     batch = BatchDecoder(HashModel(VOCAB))
     with pytest.raises(IndexError):

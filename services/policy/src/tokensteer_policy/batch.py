@@ -105,6 +105,26 @@ class BatchDecoder:
         """Rows in the batch now."""
         return len(self._rows)
 
+    @property
+    def waiting(self) -> list[Hashable]:
+        """The keys of the decodes added and not yet in the batch, oldest first."""
+        return [key for key, _ in self._waiting]
+
+    def cancel(self, key: Hashable) -> bool:
+        """Drop a decode, waiting or running (its result never comes; the other rows are untouched);
+        False when no decode has that key."""
+        for i, (k, _) in enumerate(self._waiting):
+            if k == key:
+                del self._waiting[i]
+                return True
+        for i, (k, _) in enumerate(self._rows):
+            if k == key:
+                keep = [j for j in range(len(self._rows)) if j != i]
+                self._rows = [self._rows[j] for j in keep]
+                self._state = self.model.select(self._state, keep) if keep else None
+                return True
+        return False
+
     def step(self) -> list[tuple[Hashable, DecodeResult]]:
         """Admit the rows added since the last step (one batched prefill), run one model pass for every
         row waiting on one, and hand back the decodes that ended."""

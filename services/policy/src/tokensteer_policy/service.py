@@ -2,7 +2,8 @@
 
 - `keys.policy_spec` (queryable, bodiless): the PolicySpec; also published at start and whenever
   the engine changes (`swap_engine`).
-- `keys.policy_infer` (queryable): Observation -> ActionChunk. The newest SteeringTokens (a newer
+- `keys.policy_infer` (queryable): Observation -> ActionChunk. Queries of different episodes are
+  decoded together (`batching.py`, `batch_window_s`; 0: one at a time). The newest SteeringTokens (a newer
   message supersedes older ones) are injected only if unexpired
   (now <= expires, on the service's clock: sim time with `use_sim_time`), built for the
   current spec_version, for this episode (or for no particular episode), of the spec's shape and
@@ -16,14 +17,18 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 
 from tokensteer_proto.clock import SimClock
 from tokensteer_proto.messages import (MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SimTime,
                                       SteeringControl, SteeringRelease, SteeringTokens)
-from tokensteer_proto.runtime import Service
+from tokensteer_proto.errors import StaleError
+from tokensteer_proto.runtime import Pending, Service
 
-from .engine import PROMPT_FORMAT, PolicyEngine
+from .batching import InferBatch
+from .engine import PROMPT_FORMAT, Inference, PolicyEngine
 from .settings import PolicySettings
 
 
@@ -44,8 +49,12 @@ class PolicyService(Service):
         self._released_at = 0.0
         self._traces: list[tuple[Observation, object, object, str]] = []
         self._next_engine: PolicyEngine | None = None
-        self._episode_chunks: tuple[str | None, int] = (None, 0)
-        """(episode, chunks decoded for it so far): the engine samples only an episode's first chunks."""
+        self._episode_chunks: OrderedDict[str, int] = OrderedDict()
+        """Chunks decoded so far for each recent episode: the engine samples only an episode's first chunks."""
+        self._batches: list[InferBatch] = []
+        """The batch decoding now (last) and those of engines swapped out, finishing their rows."""
+        self._inflight: dict[int, tuple[Pending, Observation, SteeringTokens | None, PolicyEngine]] = {}
+        self._next_key = 0
         self._control_in = self._steering_in = self._release_in = None  # inboxes, declared in setup()
         self._spec = self._make_spec()
 
@@ -55,7 +64,10 @@ class PolicyService(Service):
         # a query that waited behind a slow decode is not decoded: the sim has given up on it by then.
         # On sim time nobody gives up (a lockstep sim waits for its answer), so none is stale.
         max_wait = None if self.settings.use_sim_time else self.settings.infer_max_wait_s
-        self.serve(self.keys.policy_infer, Observation, self.on_infer, max_wait_s=max_wait)
+        if self.settings.batch_window_s > 0:
+            self.serve(self.keys.policy_infer, Observation, self.on_infer_batched, max_wait_s=max_wait, deferred=True)
+        else:
+            self.serve(self.keys.policy_infer, Observation, self.on_infer, max_wait_s=max_wait)
         # polled (no handler) so that an inference always sees what arrived before it
         self._control_in = self.subscribe(self.keys.policy_control, SteeringControl, fifo=True)
         self._steering_in = self.subscribe(self.keys.steering_tokens, SteeringTokens, fifo=True)
@@ -66,7 +78,13 @@ class PolicyService(Service):
         self._pump()
         self._flush_traces()
 
+    def poll(self) -> None:
+        self._step_batches()
+
     def teardown(self) -> None:
+        for batch in self._batches:
+            for key in batch.clear():
+                self._fail(key, StaleError("the policy service is stopping"))
         self._flush_traces()
 
     def _flush_traces(self) -> None:
@@ -165,6 +183,33 @@ class PolicyService(Service):
         return tok, "ok"
 
     def on_infer(self, obs: Observation) -> ActionChunk:
+        """Decode one observation alone, now (`batch_window_s` = 0, and the tests)."""
+        try:
+            tok, engine, request = self._request(obs)
+            inference = engine.run(request)
+        except Exception as exc:  # a decode failure is an invalid chunk, never a crash
+            return self._decode_failed(obs, exc)
+        return self._reply(obs, tok, engine, inference)
+
+    def on_infer_batched(self, obs: Observation, pending: Pending) -> None:
+        """Queue the observation's decode in the running batch; `poll` replies when it ends."""
+        key, self._next_key = self._next_key, self._next_key + 1
+        try:
+            tok, engine, request = self._request(obs)
+            batch = self._batch_for(engine)
+            old = batch.add(key, request, obs.episode_id, arrived=pending.arrived)
+        except Exception as exc:  # a request the decoder refuses: an invalid chunk for this episode only
+            pending.reply(self._decode_failed(obs, exc))
+            return
+        self._inflight[key] = (pending, obs, tok, engine)
+        if old is not None:
+            self.count("superseded_queries")
+            self._fail(old, StaleError("a newer observation of the episode came before this one was decoded"))
+        self.wake()
+
+    def _request(self, obs: Observation):
+        """(steering used, engine, DecodeRequest) for an observation, with the steering and control
+        that arrived before it."""
         if isinstance(self.clock, SimClock):  # lockstep: the steering made for this instant is in first
             self.sync_upstream(self.message(SimTime, time=obs.stamp, step=obs.step, episode_id=obs.episode_id))
         self._pump()
@@ -172,26 +217,71 @@ class PolicyService(Service):
         self.count(f"steering_{why}")
         ids = tok.ids.tolist() if tok is not None else []
         b, w = (self.b, self.w) if tok is not None else (0, 0)
-        episode, n = self._episode_chunks
-        n = n if obs.episode_id == episode else 0
-        self._episode_chunks = (obs.episode_id, n + 1)
-        try:
-            inf = self.engine.infer(obs, ids, b, w, chunk_index=n, rule=self.rule)
-        except Exception as exc:  # a decode failure is an invalid chunk, never a crash
-            self.count("decode_errors")
-            self.log.exception("decode failed")
-            return self.message(ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=False,
-                                reason=f"decode failed: {type(exc).__name__}: {exc}"[:512], spec_version=self.engine.spec_version)
+        n = self._episode_chunks.pop(obs.episode_id, 0)
+        self._episode_chunks[obs.episode_id] = n + 1
+        while len(self._episode_chunks) > 1024:
+            self._episode_chunks.popitem(last=False)
+        return tok, self.engine, self.engine.request(obs, ids, b, w, chunk_index=n, rule=self.rule)
+
+    def _batch_for(self, engine: PolicyEngine) -> InferBatch:
+        if not self._batches or self._batches[-1].model is not engine.model:
+            s = self.settings
+            max_wait = None if s.use_sim_time else s.infer_max_wait_s
+            self._batches.append(InferBatch(engine.model, s.batch_window_s, s.batch_max_rows, max_wait))
+        return self._batches[-1]
+
+    def _step_batches(self) -> None:
+        """One pass of each batch that is due; reply to the decodes that ended; wake again while work remains."""
+        for batch in list(self._batches):
+            for key in batch.stale():
+                self.count("stale_queries")
+                self._fail(key, StaleError(f"waited over {batch.max_wait_s} s for a row in the batch: not decoded"))
+            wait = batch.wait_s()
+            if wait is None:
+                if batch is not self._batches[-1]:
+                    self._batches.remove(batch)  # an old engine's batch, drained
+                continue
+            if wait > 0:
+                self.wake_in(wait)
+                continue
+            try:
+                done = batch.step()
+            except Exception as exc:  # a failed pass: every row of the batch gets an invalid chunk
+                for key in batch.clear():
+                    pending, obs, _, _ = self._inflight.pop(key)
+                    pending.reply(self._decode_failed(obs, exc))
+                continue
+            for key, result in done:
+                pending, obs, tok, engine = self._inflight.pop(key)
+                pending.reply(self._reply(obs, tok, engine, engine.chunk(result)))
+            self.count("batch_passes")
+            self.count("batch_rows", batch.running + len(done))
+            if len(batch):
+                self.wake()
+
+    def _fail(self, key: int, error: Exception) -> None:
+        entry = self._inflight.pop(key, None)
+        if entry is not None:
+            entry[0].fail(error)
+
+    def _decode_failed(self, obs: Observation, exc: Exception) -> ActionChunk:
+        self.count("decode_errors")
+        self.log.error("decode failed", exc_info=exc)
+        return self.message(ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=False,
+                            reason=f"decode failed: {type(exc).__name__}: {exc}"[:512], spec_version=self.engine.spec_version)
+
+    def _reply(self, obs: Observation, tok: SteeringTokens | None, engine: PolicyEngine, inf: Inference) -> ActionChunk:
+        """The chunk for an observation's decode (clipped, counted, its trace kept for the next tick)."""
         r, c = inf.result, inf.chunk
         self.count("chunks_valid" if c.valid else "chunks_invalid")
         actions = self.clip(c.actions) if c.valid else None
         steered = r.window_width > 0
-        self._traces.append((obs, r, c, self.engine.spec_version))
+        self._traces.append((obs, r, c, engine.spec_version))
         return self.message(
             ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=c.valid, reason=c.reason,
             actions=actions, steered=steered, window_start=r.window_start,
             window_width=r.window_width, direction=tok.direction if (tok is not None and steered) else None,
-            spec_version=self.engine.spec_version, decode_ms=r.total_ms,
+            spec_version=engine.spec_version, decode_ms=r.total_ms,
         )
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
