@@ -74,6 +74,8 @@ def test_bootstrap_intervals_and_their_edges():
     assert stats.bootstrap([0.4] * 5).row() == [0.4, 0.4, 0.4, 5]
     one = stats.bootstrap([0.7])
     assert one.value == 0.7 and math.isnan(one.low) and one.cell() == "0.70 (n 1)"
+    few = stats.bootstrap([0.5, 0.6, 0.7, 0.8])  # too few to resample: the value and its n, no interval
+    assert few.value == pytest.approx(0.65) and few.cell() == "0.65 (n 4)"
     assert math.isnan(stats.bootstrap([]).value)
     with pytest.raises(ValueError, match="non-finite"):
         stats.bootstrap([0.5, float("nan")])

@@ -23,6 +23,10 @@ LEVEL = 0.95
 ALPHA = 0.05
 RESAMPLES = 9999
 SEED = 0
+BOOTSTRAP_MIN_N = 5
+"""Fewer values than this get no bootstrap interval: resampling 2-4 values gives intervals far
+narrower than the uncertainty (they cannot reach past the sample's range), so the cell shows the
+value and its n alone."""
 """The bootstrap's and the permutation tests' random seed: a report is the same every time it is made."""
 
 
@@ -70,8 +74,9 @@ def rate(flags: Sequence[bool]) -> Estimate:
 
 
 def bootstrap(values: Sequence[float], statistic: str = "mean") -> Estimate:
-    """Mean or median of `values` with a BCa bootstrap interval. Non-finite values are refused: a
-    missing measurement must be left out by the caller, visibly, never averaged in as 0 or NaN."""
+    """Mean or median of `values` with a BCa bootstrap interval (none below `BOOTSTRAP_MIN_N`
+    values). Non-finite values are refused: a missing measurement must be left out by the caller,
+    visibly, never averaged in as 0 or NaN."""
     fn: Callable[..., float] = {"mean": np.mean, "median": np.median}[statistic]
     x = np.asarray(list(values), dtype=float)
     if not np.all(np.isfinite(x)):
@@ -79,8 +84,8 @@ def bootstrap(values: Sequence[float], statistic: str = "mean") -> Estimate:
     if x.size == 0:
         return Estimate(NAN, NAN, NAN, 0, f"bootstrap {statistic}")
     value = float(fn(x))
-    if x.size == 1:
-        return Estimate(value, NAN, NAN, 1, f"bootstrap {statistic}")
+    if x.size < BOOTSTRAP_MIN_N:
+        return Estimate(value, NAN, NAN, int(x.size), f"bootstrap {statistic}")
     if np.all(x == x[0]):
         return Estimate(value, value, value, int(x.size), f"bootstrap {statistic}")
     low = high = NAN
