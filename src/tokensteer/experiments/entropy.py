@@ -137,7 +137,9 @@ class EntropyExperiment(Experiment):
             verb = ("lower than" if d < 0 else "higher than") if t.significant else "not shown to differ from"
             lines.append(f"The last action position's entropy is {verb} the chunk's other free positions' mean (median "
                          f"{d:+.2f} nats; paired by chunk, {t.cell()}); the paper: it falls late in the chunk.")
-        return "**Tests** (two-sided; words follow the test, p < 0.05):\n\n" + "\n".join(f"- {x}" for x in lines)
+        return ("**Tests** (two-sided; words follow the test, p < 0.05). These three are the paper's claims, tested once "
+                "each; the tables' per-position p-values are many (one a position and alignment) and uncorrected for "
+                "multiple comparisons — read them as description, not as further findings:\n\n" + "\n".join(f"- {x}" for x in lines))
 
     def _differ(self, records: list[dict[str, Any]]) -> str:
         return protocol.where_we_differ([
@@ -146,7 +148,9 @@ class EntropyExperiment(Experiment):
             "**Entropy.** Over the action-token range (the distribution renormalised there, before the grammar mask), at "
             "action positions only: the end marker is left out. Later positions exist only in longer chunks, so each "
             "position's n is given; the from-the-end table aligns every chunk at its end instead.",
-            *protocol.common(records, self.n, "20 scenes × 4 directions (80 trials)", "none (the first chunk is what is measured)")])
+            *protocol.common(records, f"{self.n} scenes × {len(DIRECTIONS)} directions steered ({self.n * len(DIRECTIONS)} trials) "
+                             f"and the same {self.n} scenes unsteered", "20 scenes × 4 directions (80 trials)",
+                             "none (the first chunk is what is measured)")])
 
 
 def first_chunks(records: list[dict[str, Any]]) -> tuple[dict[str, tuple[dict, dict]], dict[str, tuple[dict, dict]]]:

@@ -29,6 +29,11 @@ def _values(records: list[dict[str, Any]], key: str) -> list[Any]:
     return sorted({str(r.get(key)) for r in records})
 
 
+def _steps(m: int) -> str:
+    """`600 steps (40 s)`: an episode limit in 15 Hz steps and sim seconds."""
+    return f"{m} step{'s' if m != 1 else ''} ({m / robot.CONTROL_HZ:.3g} s)"
+
+
 def common(records: list[dict[str, Any]], n: int | str, paper_n: str, paper_limit: str) -> list[str]:
     """The differences every experiment shares, as the records show them."""
     execute = _values(records, "execute_steps")
@@ -36,7 +41,7 @@ def common(records: list[dict[str, Any]], n: int | str, paper_n: str, paper_limi
     for r in records:
         if r.get("max_steps") is not None:
             limits.setdefault(r["task"], set()).add(int(r["max_steps"]))
-    said = "; ".join(f"{t} {', '.join(f'{m} steps ({m / robot.CONTROL_HZ:.0f} s)' for m in sorted(ms))}"
+    said = "; ".join(f"{t} {', '.join(_steps(m) for m in sorted(ms))}"
                      for t, ms in sorted(limits.items())) or "not recorded (records made before the sim said)"
     cams = sorted({tuple(r["cameras"]) for r in records if r.get("cameras") and None not in r["cameras"]})
     out = [

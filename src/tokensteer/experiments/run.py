@@ -74,11 +74,13 @@ def command_line(name: str, params: Params, options: DeploymentOptions) -> str:
     return shlex.join(args)
 
 
-def setting_of(exp: Experiment, policy: dict[str, Any], options: DeploymentOptions, command: str) -> dict[str, Any]:
-    """run.json: everything that shapes this experiment's trials, as it reads back from JSON."""
+def setting_of(exp: Experiment, policy: dict[str, Any], options: DeploymentOptions, command: str,
+               code: str | None = None) -> dict[str, Any]:
+    """run.json: everything that shapes this experiment's trials, as it reads back from JSON;
+    `code` is the version the running command started from (default: the tree's now)."""
     sampling = dataclasses.asdict(options.sampling) if options.sampling is not None else {"mode": "greedy"}
     return _jsonable({"experiment": exp.name, "policy": policy, "deployment": options.describe()["deployment"],
-                      "execute": options.execute, "sampling": sampling, "command": command, "code": git_version(),
+                      "execute": options.execute, "sampling": sampling, "command": command, "code": code or git_version(),
                       **exp.setting()})
 
 
@@ -90,6 +92,7 @@ def run_experiments(name: str, params: Params, options: DeploymentOptions, out: 
     experiments = [make_experiment(n, params) for n in names_for(name)]
     plans = [(e, e.trials()) for e in experiments]
     started = time.perf_counter()
+    code = git_version()  # the code this command runs: the tree may change under a long run
     summary: dict[str, Any] = {"experiments": {}}
     sections: list[tuple[Experiment, dict[str, Any], list[dict[str, Any]], str]] = []
     with options.deployment(report) as dep:
@@ -100,7 +103,7 @@ def run_experiments(name: str, params: Params, options: DeploymentOptions, out: 
             for exp, trials in plans:
                 where = out if len(plans) == 1 else out / exp.name
                 store = RecordStore(where)
-                setting = setting_of(exp, policy, options, command_line(exp.name, params, options))
+                setting = setting_of(exp, policy, options, command_line(exp.name, params, options), code)
                 checked = tuple(k for k in setting if k not in UNCHECKED)
                 done = {r["key"]: r for r in store.open(setting, fresh=fresh, checked=checked)}
                 todo = [t for t in trials if t.key not in done]
@@ -209,7 +212,7 @@ def header(title: str, setting: dict[str, Any], records: list[dict[str, Any]], w
         ["trials", f"{len(records)} ({setting['trials_per_cell']} {setting['cell']}), seeds from {setting['seed_base']}, "
                    f"episode limits (steps at 15 Hz): {limits}" if "cell" in setting
                    else f"{len(records)} (each experiment's section says how they were drawn)"],
-        ["code", f"tokensteer {setting.get('code', 'unknown')} (at the run's latest start); report written by {git_version()}"],
+        ["code", f"tokensteer {setting.get('code', 'unknown')} (when the command that made the latest records started); report written by {git_version()}"],
         ["date", datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")],
         ["time", f"{sim_s:.0f} s of sim time in {trial_wall:.0f} s of trials ({sim_s / max(trial_wall, 1e-9):.2f}× real time)"
                  + (f"; {wall_s:.0f} s wall for the command" if wall_s is not None else "")],
