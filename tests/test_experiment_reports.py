@@ -361,7 +361,9 @@ def test_a_report_is_made_again_from_its_records_alone(tmp_path):
     assert regenerate(tmp_path) == [where / "report.md", tmp_path / "report.md"]
     again = (where / "report.md").read_text()
     assert first in again and "Reproduce: `tokensteer experiment window --trials 4`" in again
-    assert "Reproduce: `tokensteer experiment all --trials 4`" in (tmp_path / "report.md").read_text()
+    combined = (tmp_path / "report.md").read_text()
+    assert "Reproduce: `tokensteer experiment all --trials 4`" in combined
+    assert f"tokensteer {setting['code']} (" in combined and "decoding mode greedy" in combined  # the run's, not "unknown"
     import gzip
 
     (where / (RECORDS + ".gz")).write_bytes(gzip.compress((where / RECORDS).read_bytes()))

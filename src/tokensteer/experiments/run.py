@@ -166,7 +166,7 @@ def combine(out: Path, sections: list[tuple[Experiment, dict[str, Any], list[dic
     command = shlex.split(first["command"]) if first.get("command") else None
     if command:
         command[2] = "all"  # tokensteer experiment NAME ...: the same options made every section
-    common = {k: first[k] for k in ("policy", "deployment")} | {"experiment": "all", "command": command and shlex.join(command)}
+    common = {k: first[k] for k in ("policy", "deployment", "code", "execute", "sampling") if k in first} | {"experiment": "all", "command": command and shlex.join(command)}
     (out / "report.md").write_text(header("All experiments", common, all_records, wall_s) + "\n\n" + "\n\n".join(parts) + "\n")
 
 
