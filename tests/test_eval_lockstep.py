@@ -36,7 +36,7 @@ def one_at_a_time():
 
 
 # 3 slots for 5 episodes (slots are refilled), each decode joining the running batch as soon as it is
-# asked; 4 slots with `--batch 4`'s default (decodes join two at a time)
+# asked; 4 slots with `--batch 4`'s default (rounds: the four decodes start together)
 @pytest.mark.parametrize("k, min_join", [(3, 1), (4, None)])
 def test_lockstep_rows_equal_one_at_a_time(one_at_a_time, k, min_join):
     runner, jobs, alone = one_at_a_time

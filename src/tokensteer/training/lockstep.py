@@ -2,10 +2,10 @@
 
 Every live episode has one decode in a shared `BatchDecoder` (each row its own decode: the same
 result as alone). As soon as an episode's decode ends it runs its chunk (`Episode.advance`) and its
-next decode joins the running batch at the next pass (iteration-level batching, as vLLM's
-scheduler), so no episode waits for the longest decode of a round and the batch stays at K rows; a
-slot whose episode ends takes the next job at once, until the jobs run out. An episode's row is the
-one `Runner.episode` gives for it (`tests/test_eval_lockstep.py`).
+next decode is queued; queued decodes join the running batch `min_join` at a time (iteration-level
+batching, as vLLM's scheduler; by default all K, i.e. rounds, which measured cheapest on CPU: the
+shared prefill is worth the wait). A slot whose episode ends takes the next job at once, until the
+jobs run out. An episode's row is the one `Runner.episode` gives for it (`tests/test_eval_lockstep.py`).
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ def run_lockstep(runner: Runner, jobs: Sequence[Job], k: int, on_row: Callable[[
                  min_join: int | None = None) -> list[dict[str, Any]]:
     """Run `jobs` at most `k` at a time, every decode in one `BatchDecoder`; rows in the jobs' order
     (`on_row(index, row)` as each episode ends). `min_join`: decodes that join the running batch
-    together (they share one prefill; default `default_join(k)`); k: rounds, every episode's decode
-    starting together."""
+    together (they share one prefill; default `default_join(k)`: rounds, every episode's decode starting
+    together); 1: each joins as soon as it is asked."""
     if k < 1:
         raise ValueError("k must be at least 1")
     engine = runner.engine
@@ -62,9 +62,11 @@ def run_lockstep(runner: Runner, jobs: Sequence[Job], k: int, on_row: Callable[[
 
 
 def default_join(k: int) -> int:
-    """How many decodes join a running batch together, for K episodes (measured in
-    `benchmarks/bench_eval_batch.py`)."""
-    return max(1, k // 2)
+    """How many decodes join a running batch together, for K episodes: all K (rounds: every
+    episode's decode starts in one batched prefill). 16 block_bowl episodes of 100 steps at K = 16
+    took 18.7 CPU s with rounds, 19.4-22.8 with 8 joining together, 20.6 with 4 and 25.9 with 1
+    (`docs/batching.md`): a shared prefill saves more than a row waiting for the round costs."""
+    return max(1, k)
 
 
 _RUNNER: Runner | None = None
