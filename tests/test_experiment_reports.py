@@ -211,6 +211,7 @@ def test_entropy_against_the_unsteered_baseline_on_the_same_scenes(tmp_path):
     exp = make_experiment("entropy", Params(trials=20))
     text = exp.report(_entropy_records(20, drop=1.0), tmp_path)
     assert "steered entropy is lower than the unsteered policy's" in text
+    assert "| forward | 20 | 3 |" in text and "| unsteered (baseline) | 20 | 1 |" in text  # ids s % 3 steered, one unsteered
     assert f"p = {2 / 2 ** 20:.3g} (n 20)" in text  # every scene lower: the exact signed-rank's smallest p
     curve = {(r["alignment"], r["position"], r["condition"]): r for r in _cells(tmp_path / "entropy.csv")}
     assert int(curve[("start", "3", "steered")]["n"]) == 80 and int(curve[("start", "3", "unsteered")]["n"]) == 20

@@ -86,8 +86,9 @@ class EntropyExperiment(Experiment):
         self._draw(fig, steered, curves)
         distinct = {d: len({tuple(t["ids"]) for r, t in steered.values() if r["tags"]["direction"] == d}) for d in DIRECTIONS}
         per_dir = {d: sum(1 for r, _ in steered.values() if r["tags"]["direction"] == d) for d in DIRECTIONS}
-        div = table(["direction", "scenes", "distinct token sequences after the same steering prefix"],
-                    [[d, per_dir[d], distinct[d]] for d in DIRECTIONS])
+        free = len({tuple(t["ids"]) for _, t in unsteered.values()})
+        div = table(["direction", "scenes", "distinct token sequences (steered: after the same steering prefix)"],
+                    [[d, per_dir[d], distinct[d]] for d in DIRECTIONS] + [["unsteered (baseline)", len(unsteered), free]])
         nan = metrics.nan_count([*rows_s.values(), *rows_u.values()])
         notes = (f"{nan} action positions had no finite entropy and are left out of their means (never counted as 0). "
                  if nan else "Every action position had a finite entropy. ")
