@@ -22,8 +22,6 @@ lengths) is a published figure, not re-measured here: compare with care. ~20 GB 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import tempfile
 import time
@@ -97,12 +95,10 @@ def build_model(args: Args, device: str):
 def main(args: Args) -> int:
     import torch
 
-    if not args.tiny_cpu and not torch.cuda.is_available():
-        print("bench_openpi_gpu: CUDA is not available; this benchmark needs a GPU (--tiny-cpu checks the script).",
-              file=sys.stderr)
-        return 2
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import decode_common as bench
+    if bench.cuda_missing("bench_openpi_gpu", args.tiny_cpu):
+        return 2
 
     from tokensteer_policy.testing import constant_chunk, make_obs
 
@@ -117,11 +113,7 @@ def main(args: Args) -> int:
               "layout": model.layout, "position_skip": model.position_skip,
               "dtype": "float32" if args.tiny_cpu else args.dtype, "build_s": build_s,
               "timing": timing, "openpi_published_4090_ms": OPENPI_4090_MS}
-    print(json.dumps({k: v for k, v in result.items() if k != "timing"}))
-    print(bench.format_table(timing))
-    out = args.out or (Path(os.environ["OUT"]) / "bench_openpi_gpu.json" if os.environ.get("OUT") else None)
-    if out:
-        out.write_text(json.dumps(result, indent=2))
+    bench.report(result, bench.format_table(timing), args.out, "bench_openpi_gpu.json")
     return 0
 
 
