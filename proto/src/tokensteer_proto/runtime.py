@@ -223,6 +223,7 @@ class Service:
         self._deferred: set[str] = set()
         self._wake_at = float("inf")
         self._declared: list[Any] = []
+        self._watchers: dict[str, zenoh.Publisher] = {}
         self._seq = 0
         self._started = time.monotonic()
         self._health_state = "starting"
@@ -280,6 +281,16 @@ class Service:
         """Encode and put a message."""
         self._session().put(key, codec.encode(message))
         self.counters.add("out")
+
+    def watched(self, key: str) -> bool:
+        """Whether a subscriber anywhere matches `key` now (Zenoh's matching status, through the
+        router too): what is costly to make and only ever read by a subscriber (the sim's camera
+        images for viewers) need not be made for nobody."""
+        publisher = self._watchers.get(key)
+        if publisher is None:
+            publisher = self._watchers[key] = self._session().declare_publisher(key)
+            self._declared.append(publisher)
+        return bool(publisher.matching_status.matching)
 
     @property
     def sender(self) -> str:
@@ -384,6 +395,7 @@ class Service:
                 except Exception:  # already gone with a closing session
                     pass
             self._declared.clear()
+            self._watchers.clear()
             session, self.session = self.session, None
             session.close()
             self.log.info("stopped", extra={"counters": self.counters.snapshot()})

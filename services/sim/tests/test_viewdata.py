@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import zenoh
@@ -40,26 +42,36 @@ def test_scene_geoms_follow_the_physics() -> None:
     np.testing.assert_allclose(after - before, [0.1, 0.0, 0.0], atol=1e-9)
 
 
-def test_the_sim_publishes_scene_and_cameras_for_viewers() -> None:
+@contextlib.contextmanager
+def viewed_sim(joint_speed: float) -> Iterator[tuple[SimService, Client]]:
+    """A real-time sim publishing 48 px view images at 10 Hz, a fake policy moving joint 1 at
+    `joint_speed` rad/s, and the test's client of the sim (closed after)."""
     ns = unique_namespace("simview")
     sim = SimService(SimSettings(namespace=ns, zenoh=ZenohSettings(listen=["tcp/127.0.0.1:0"]), width=32, height=32,
                                  real_time=True, view_hz=10.0, view_size=48))
     with sim:
         loc = sim.listen_locators()
-        with FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), constant_chunk(0.3)):
+        with FakePolicy(ServiceSettings(namespace=ns, zenoh=ZenohSettings(connect=loc)), constant_chunk(joint_speed)):
             client = Client(sim.keys, loc)
-            got: dict[str, list] = {"scene": [], "cameras": []}
-            subs = [client.session.declare_subscriber(sim.keys.sim_scene, lambda s: got["scene"].append(
-                        codec.decode(s.payload.to_bytes(), SceneState))),
-                    client.session.declare_subscriber(sim.keys.sim_cameras, lambda s: got["cameras"].append(
-                        codec.decode(s.payload.to_bytes(), CameraFrames)))]
-            wait_until_seen(sim, "policy")
-            started = client.command(action="start", task="block_bowl", seed=0, max_steps=15)
-            client.wait_for("timeout")
-            wait_until(lambda: any(m.step == 15 for m in got["scene"]))  # the end's scene follows the end event
-            for s in subs:
-                s.undeclare()
-            client.close()
+            try:
+                yield sim, client
+            finally:
+                client.close()
+
+
+def test_the_sim_publishes_scene_and_cameras_for_viewers() -> None:
+    with viewed_sim(0.3) as (sim, client):
+        got: dict[str, list] = {"scene": [], "cameras": []}
+        subs = [client.session.declare_subscriber(sim.keys.sim_scene, lambda s: got["scene"].append(
+                    codec.decode(s.payload.to_bytes(), SceneState))),
+                client.session.declare_subscriber(sim.keys.sim_cameras, lambda s: got["cameras"].append(
+                    codec.decode(s.payload.to_bytes(), CameraFrames)))]
+        wait_until_seen(sim, "policy")
+        started = client.command(action="start", task="block_bowl", seed=0, max_steps=15)
+        client.wait_for("timeout")
+        wait_until(lambda: any(m.step == 15 for m in got["scene"]))  # the end's scene follows the end event
+        for s in subs:
+            s.undeclare()
     ours = [m for m in got["scene"] if m.episode_id == started.episode_id]
     frames = [m for m in got["cameras"] if m.episode_id == started.episode_id]
     # one at the start, ~10 Hz over the episode (1 s of steps; longer on a loaded box), one at the end:
@@ -71,3 +83,25 @@ def test_the_sim_publishes_scene_and_cameras_for_viewers() -> None:
     assert frames[0].exterior_image.shape == (48, 48, 3) and frames[0].wrist_image.shape == (48, 48, 3)
     assert frames[0].exterior_image.std() > 5            # a rendered picture, not a blank
     assert np.linalg.norm(ours[-1].links[-1] - ours[0].links[-1]) > 0.01  # the arm moved (joint 1 at 0.3 rad/s)
+
+
+def test_camera_images_are_rendered_only_while_a_viewer_subscribes() -> None:
+    with viewed_sim(0.1) as (sim, client):
+        scenes: list[SceneState] = []
+        frames: list[CameraFrames] = []
+        scene_sub = client.session.declare_subscriber(sim.keys.sim_scene, lambda s: scenes.append(
+            codec.decode(s.payload.to_bytes(), SceneState)))
+        wait_until_seen(sim, "policy")
+        client.command(action="start", task="block_bowl", seed=0, max_steps=600)
+        # a scene viewer only: scenes go out, no camera images are rendered for nobody
+        wait_until(lambda: sim.counters.snapshot().get("view_images_unwatched", 0) >= 3)
+        assert len(scenes) >= 3
+        cameras_sub = client.session.declare_subscriber(sim.keys.sim_cameras, lambda s: frames.append(
+            codec.decode(s.payload.to_bytes(), CameraFrames)))
+        wait_until(lambda: len(frames) >= 2)  # a camera viewer: rendered and published again
+        unwatched = sim.counters.snapshot()["view_images_unwatched"]
+        cameras_sub.undeclare()
+        wait_until(lambda: sim.counters.snapshot()["view_images_unwatched"] > unwatched)  # nobody again
+        client.command(action="stop")
+        scene_sub.undeclare()
+    assert frames[0].exterior_image.shape == (48, 48, 3) and frames[0].exterior_image.std() > 5

@@ -425,8 +425,12 @@ class SimService(Service):
         episode_id = ep.episode_id if ep else None
         self.publish(self.keys.sim_scene, self.message(
             SceneState, episode_id=episode_id, step=env.step_count, task=env.task.name, **self._view.scene(env)))
-        images = self._view.images(env)
-        if images is not None:
+        # the images are rendered only for a viewer that subscribes: rendered for nobody (no view, as
+        # in a benchmark or an experiment) they took half the sim's CPU beside the policy's decode
+        images = self._view.images(env) if self.watched(self.keys.sim_cameras) else None
+        if images is None:
+            self.count("view_images_unwatched")
+        else:
             self.publish(self.keys.sim_cameras, self.message(
                 CameraFrames, episode_id=episode_id, step=env.step_count, exterior_image=images[0], wrist_image=images[1]))
 

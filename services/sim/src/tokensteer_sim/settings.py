@@ -60,7 +60,8 @@ class SimSettings(ServiceSettings):
     drop the rest of the open-loop chunk and ask the policy at once (the fresh chunk's first action
     runs as soon as it arrives). Off: the paper's chunk boundary (the experiments keep it)."""
     view_hz: float = Field(default=5.0, ge=0.0, le=30.0)
-    """Rate of the SceneState and CameraFrames published for viewers while an episode runs; 0: none."""
+    """Rate of the SceneState and CameraFrames published for viewers while an episode runs; 0: none.
+    The camera images are rendered only while someone subscribes to them (`Service.watched`)."""
     view_size: int | None = Field(default=None, ge=8, le=512)
     """Side of the images published for viewers. Default: the policy's camera images (no extra
     rendering); another size renders them separately (~8 ms a pair at 192 on CPU)."""
