@@ -29,6 +29,7 @@ def test_reach_markers_round_trip_and_bad_ones_are_refused():
             Reach.parse(bad)
 
 
+@pytest.mark.e2e  # starts the services and LSL processes (the quick tier skips it)
 @pytest.mark.timeout(900)
 def test_a_decoded_neural_stream_steers_along_the_users_heading(tmp_path):
     options = BciDemoOptions(heading_deg=30.0, reach_s=2.0, max_steps=75, out_dir=tmp_path, spawn=True, rate_hz=250.0,

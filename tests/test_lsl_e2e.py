@@ -63,6 +63,7 @@ def _collect(stream, episode_id: str, until, deadline_s: float) -> tuple[list, l
     return states, traces
 
 
+@pytest.mark.e2e  # starts the services and LSL processes (the quick tier skips it)
 @pytest.mark.timeout(600)
 def test_a_30_degree_lsl_stream_steers_an_episode_along_its_own_vector_and_a_lost_stream_holds():
     name = f"e2e-velocity-{time.monotonic_ns()}"

@@ -94,8 +94,7 @@ def test_camera_images_are_rendered_only_while_a_viewer_subscribes() -> None:
         wait_until_seen(sim, "policy")
         client.command(action="start", task="block_bowl", seed=0, max_steps=600)
         # a scene viewer only: scenes go out, no camera images are rendered for nobody
-        wait_until(lambda: sim.counters.snapshot().get("view_images_unwatched", 0) >= 3)
-        assert len(scenes) >= 3
+        wait_until(lambda: sim.counters.snapshot().get("view_images_unwatched", 0) >= 3 and len(scenes) >= 3)
         cameras_sub = client.session.declare_subscriber(sim.keys.sim_cameras, lambda s: frames.append(
             codec.decode(s.payload.to_bytes(), CameraFrames)))
         wait_until(lambda: len(frames) >= 2)  # a camera viewer: rendered and published again
