@@ -130,7 +130,7 @@ def batch_throughput(model: Pi0FastModel, grammar: FastGrammar, observations: Se
     (b = 0), constrained, greedy; best of `repeats`. `clock` is the timer (the process's CPU time on
     a shared CPU, the wall clock on a GPU, which is synchronised around each measurement)."""
     from tokensteer_policy.batch import decode_batch
-    from tokensteer_policy.decoder import DecodeRequest
+    from tokensteer_policy.decoder import DecodeRequest, decode_request
 
     dev = model.device
     widths = (0, 2, 4, 6)
@@ -147,7 +147,7 @@ def batch_throughput(model: Pi0FastModel, grammar: FastGrammar, observations: Se
             _sync(dev)
             best_batch = min(best_batch, clock() - t0)
             t0 = clock()
-            alone = [decode(model, r.observation, r.steering_ids, r.b, r.w, r.sampling, r.max_len, r.constraint) for r in reqs]
+            alone = [decode_request(model, r) for r in reqs]
             _sync(dev)
             best_alone = min(best_alone, clock() - t0)
         same = sum(x.text_ids == y.text_ids for x, y in zip(batched, alone))

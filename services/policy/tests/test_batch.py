@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from tokensteer_policy.batch import BatchDecoder, Looped, decode_batch
-from tokensteer_policy.decoder import DecodeRequest, Sampling, decode
+from tokensteer_policy.decoder import DecodeRequest, Sampling, decode_request
 from tokensteer_policy.lerobot_backend import Pi0FastModel
 from tokensteer_policy.testing import HashModel, constant_chunk, make_obs
 from tokensteer_proto.messages import SteeringRule
@@ -19,11 +19,6 @@ from .test_steering import COEFF, GRAMMAR, STEER, VOCAB
 TOL = 1e-5
 """Logits: the tiny random model's are O(1); the embedded policy's O(10), so 1e-4 there (as its other equivalence tests)."""
 SOFT, ADAPTIVE = SteeringRule(kind="soft", beta=2.0, sigma=3.0), SteeringRule(kind="adaptive")
-
-
-def alone(model, r: DecodeRequest):
-    return decode(model, r.observation, r.steering_ids, r.b, r.w, r.sampling, r.max_len, r.constraint,
-                  r.force_prefix, r.top_k, r.keep_logits, r.rule, r.coefficients)
 
 
 def assert_same(a, b, logits_tol: float | None = None) -> None:
@@ -59,7 +54,7 @@ def test_fake_rows_equal_their_single_decodes():
     got = decode_batch(HashModel(VOCAB, end_bias=-20.0), reqs)
     assert {r.stop for r in got} == {"end", "max_len"} and len({len(r.text_ids) for r in got}) > 2
     for r, g in zip(reqs, got, strict=True):
-        assert_same(alone(HashModel(VOCAB, end_bias=-20.0), r), g)
+        assert_same(decode_request(HashModel(VOCAB, end_bias=-20.0), r), g)
 
 
 def test_rows_join_between_passes_and_leave_when_they_end():
@@ -82,7 +77,7 @@ def test_rows_join_between_passes_and_leave_when_they_end():
         out.update(batch.step())
     assert max(model.sizes) == 4 and model.sizes[-1] < 4  # rows that ended left the batch
     for k, r in zip([*keys, late], reqs[:6], strict=True):
-        assert_same(alone(HashModel(VOCAB, end_bias=-20.0), r), out[k])
+        assert_same(decode_request(HashModel(VOCAB, end_bias=-20.0), r), out[k])
 
 
 def test_rows_join_a_running_batch_together_once_min_join_wait():
@@ -109,7 +104,7 @@ def test_rows_join_a_running_batch_together_once_min_join_wait():
     while len(batch):
         out.update(batch.step())
     for k, r in zip(keys, reqs[:3], strict=True):
-        assert_same(alone(HashModel(VOCAB, end_bias=-20.0), r), out[k])
+        assert_same(decode_request(HashModel(VOCAB, end_bias=-20.0), r), out[k])
     with pytest.raises(ValueError, match="min_join"):
         BatchDecoder(model, min_join=0)
 
@@ -126,7 +121,7 @@ def test_a_cancelled_row_leaves_and_the_others_are_untouched():
         out.update(batch.step())
     assert sorted(out) == [keys[0], keys[2], keys[3]]
     for k in (0, 2, 3):
-        assert_same(alone(HashModel(VOCAB, end_bias=-20.0), reqs[k]), out[keys[k]])
+        assert_same(decode_request(HashModel(VOCAB, end_bias=-20.0), reqs[k]), out[keys[k]])
 
 
 def test_a_bad_request_raises_on_add_and_changes_nothing():
@@ -171,7 +166,7 @@ def test_real_rows_equal_their_single_decodes(tiny_policy, state_stats, fast_tok
     got = decode_batch(m, reqs)
     assert len({len(g.text_ids) for g in got}) > 2
     for r, g in zip(reqs, got, strict=True):
-        assert_same(alone(m, r), g, logits_tol=TOL)
+        assert_same(decode_request(m, r), g, logits_tol=TOL)
 
 
 def test_real_rows_joining_a_running_batch_and_deferred_statistics(tiny_policy, state_stats, fast_tok, grammar, coefficients):
@@ -188,7 +183,7 @@ def test_real_rows_joining_a_running_batch_and_deferred_statistics(tiny_policy, 
         out.update(batch.step())
     assert any(out[k].deferred_passes for k in keys)
     for k, r in zip(keys, reqs, strict=True):
-        assert_same(alone(m, r), out[k], logits_tol=TOL)
+        assert_same(decode_request(m, r), out[k], logits_tol=TOL)
 
 
 def test_embedded_policy_rows_equal_their_single_decodes():
@@ -203,4 +198,4 @@ def test_embedded_policy_rows_equal_their_single_decodes():
                           w=(0, 2, 4, 6)[i], max_len=120, constraint=e.grammar, force_prefix=True, keep_logits=True,
                           rule=(None, ADAPTIVE, None, SOFT)[i], coefficients=e.coefficients) for i in range(4)]
     for r, g in zip(reqs, decode_batch(e.model, reqs), strict=True):
-        assert_same(alone(e.model, r), g, logits_tol=10 * TOL)
+        assert_same(decode_request(e.model, r), g, logits_tol=10 * TOL)

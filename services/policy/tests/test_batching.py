@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from tokensteer_policy.batching import InferBatch
-from tokensteer_policy.decoder import DecodeRequest
+from tokensteer_policy.decoder import DecodeRequest, decode_request
 from tokensteer_policy.engine import PolicyEngine
 from tokensteer_policy.service import PolicyService
 from tokensteer_policy.settings import PolicySettings
@@ -24,7 +24,7 @@ from tokensteer_proto.messages import ActionChunk, DecodeTrace
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.testing import unique_namespace
 
-from .test_batch import alone, assert_same
+from .test_batch import assert_same
 from .test_steering import GRAMMAR, STEER, VOCAB
 
 
@@ -65,7 +65,7 @@ def test_the_first_query_waits_the_window_and_latecomers_join_the_running_batch(
     out.update(run(batch))
     assert len(batch) == 0 and batch.wait_s() is None
     for key, obs, w in (("a", "o-a", 2), ("b", "o-b", 4), ("c", "o-c", 0), ("d", "o-d", 2)):
-        assert_same(alone(HashModel(VOCAB, end_bias=-20.0), request(obs, w)), out[key])
+        assert_same(decode_request(HashModel(VOCAB, end_bias=-20.0), request(obs, w)), out[key])
 
 
 def test_an_episode_has_one_decode_in_flight_and_waiting_ones_go_stale():

@@ -226,11 +226,15 @@ def decode(
     `coefficients` (the FAST tokens' DCT coefficients) is what the soft and adaptive rules compare.
     Many observations at once: `batch.decode_batch` (same result per row).
     """
-    req = DecodeRequest(observation, steering_ids, b, w, sampling, max_len, constraint, force_prefix, top_k,
-                        keep_logits, rule, coefficients)
+    return decode_request(model, DecodeRequest(observation, steering_ids, b, w, sampling, max_len, constraint,
+                                               force_prefix, top_k, keep_logits, rule, coefficients))
+
+
+def decode_request(model: ActionTokenModel, req: DecodeRequest) -> DecodeResult:
+    """`decode` of one request, alone (what `batch.decode_batch` gives for its row)."""
     row = _Row(model.vocab, req)
     t0 = time.perf_counter()
-    feed = _Feed(model, *model.prefill(observation))
+    feed = _Feed(model, *model.prefill(req.observation))
     row.start(feed, t0, (time.perf_counter() - t0) * 1e3)
     row.advance()
     if row.completion is not None:  # else the rows still missing are fed when the statistics ask

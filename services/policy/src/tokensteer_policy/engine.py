@@ -19,7 +19,7 @@ from tokensteer_proto.normalize import Normalizer
 
 from .action_codec import ActionCodec, Decoded
 from .batch import decode_batch
-from .decoder import DecodeRequest, DecodeResult, Sampling, decode
+from .decoder import DecodeRequest, DecodeResult, Sampling, decode_request
 from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from .steering import TokenCoefficients
@@ -141,8 +141,7 @@ class PolicyEngine:
 
     def run(self, r: DecodeRequest) -> Inference:
         """One decode of a request (from `request`), alone."""
-        return self.chunk(decode(self.model, r.observation, r.steering_ids, r.b, r.w, r.sampling, r.max_len, r.constraint,
-                                 r.force_prefix, r.top_k, r.keep_logits, r.rule, r.coefficients))
+        return self.chunk(decode_request(self.model, r))
 
     def infer_batch(self, requests: Sequence[DecodeRequest]) -> list[Inference]:
         """Many decodes (from `request`) sharing the model's passes (`batch.decode_batch`); each the
