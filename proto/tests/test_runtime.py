@@ -251,3 +251,33 @@ def test_a_deferred_query_is_answered_when_the_service_replies_and_a_refusal_at_
     with pytest.raises(ValueError, match="takes a request"):
         with Deferred(peer_settings(unique_namespace(), "b")) as bad:
             bad.serve(bad.keys.policy_trace, None, bad.on_query, deferred=True)
+
+
+class Counting(Service):
+    """Answers each query with how many intents it has taken in (polled, as the policy takes steering)."""
+
+    name = "counting"
+
+    def setup(self) -> None:
+        self.intents = self.subscribe(self.keys.intent_direction, DirectionIntent, fifo=True)
+        self.taken = 0
+        self.serve(self.keys.policy_infer, DirectionIntent, self.answer)
+
+    def answer(self, req: DirectionIntent) -> DirectionIntent:
+        self.taken += len(self.intents.drain())
+        return self.message(DirectionIntent, active=False, source=str(self.taken))
+
+
+def test_a_query_sees_every_message_its_asker_put_before_it():
+    """Zenoh delivers one sender's put and query in order; the runtime must not reorder them (its
+    callbacks run on Zenoh's receive thread, not one Python thread per callback): a policy's decode
+    must see the steering tokens put before its query."""
+    ns = unique_namespace()
+    with Counting(peer_settings(ns, "a")) as svc:
+        with Service(peer_settings(ns, "b", listen=False, connect=svc.listen_locators())) as peer:
+            assert _connected(svc, peer)
+            for n in range(1, 201):
+                peer.publish(peer.keys.intent_direction, peer.message(DirectionIntent, active=False, source="x"))
+                answer = peer.query(peer.keys.policy_infer, peer.message(DirectionIntent, active=False, source="q"),
+                                    DirectionIntent, timeout_s=10.0)
+                assert answer.source == str(n), f"query {n} saw {answer.source} of the {n} messages put before it"
