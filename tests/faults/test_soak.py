@@ -25,6 +25,8 @@ pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the q
 
 SERVICES = ("kinematics", "intent", "policy", "sim")
 LONG_S = int(os.environ.get("TOKENSTEER_SOAK_S", 1800))
+WINDOW_S = 300.0
+"""The long soak's report is per window of this length (the CI one's: thirds of its 30 s)."""
 
 
 def _delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
@@ -42,10 +44,15 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
     started = d.command(action="start", task="block_bowl", seed=31, max_steps=100_000)
     episodes = [started.episode_id]
     samples: list[tuple[float, dict[str, int]]] = []
+    window = min(WINDOW_S, seconds / 3)
+    edges = [t0 + window * (i + 1) for i in range(int(seconds // window))]
+    sim_at = [before["sim"]]  # the sim's counters at each window's end (holds, late chunks)
     end = t0 + seconds
     while time.time() < end:
         time.sleep(min(10.0, max(0.0, end - time.time())))
         samples.append((time.time() - t0, {s: _rss_kib(pids[s])[0] for s in SERVICES}))
+        while len(sim_at) <= len(edges) and time.time() >= edges[len(sim_at) - 1]:
+            sim_at.append(d.counters("sim", edges[len(sim_at) - 1]))
         ended = [e for e in d.events.since(t0) if e.episode_id == episodes[-1] and e.kind in ("success", "timeout", "stopped")]
         if ended:  # an episode that succeeded: start the next one
             episodes.append(d.command(action="start", task="block_bowl", seed=31 + len(episodes), max_steps=100_000).episode_id)
@@ -76,4 +83,26 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
                  rss_mib={s: round(rss1[s] / 1024) for s in SERVICES},
                  rss_drift_mib={s: round((rss1[s] - rss0[s]) / 1024, 1) for s in SERVICES},
                  rss_drift_mib_per_h={s: round((rss1[s] - rss0[s]) / 1024 / hours, 1) for s in SERVICES},
-                 counters={s: _delta(after[s], before[s]) for s in SERVICES})
+                 counters={s: _delta(after[s], before[s]) for s in SERVICES},
+                 windows=_windows(t0, window, states, d.traces.since(t0), sim_at, samples))
+
+
+def _windows(t0: float, window: float, states: list, traces: list, sim_at: list[dict[str, int]],
+             samples: list[tuple[float, dict[str, int]]]) -> list[dict[str, object]]:
+    """The soak window by window: control period and decode time (p50/p95), steps, holds and late
+    chunks, and each service's RSS at the window's end — a drift or a slowdown shows as a trend."""
+    out = []
+    for i in range(len(sim_at) - 1):
+        a, b = t0 + i * window, t0 + (i + 1) * window
+        stamps = np.array([m.stamp for m in states if a <= m.stamp < b])
+        gaps = np.diff(stamps)
+        gaps = gaps[gaps < 2.0] * 1000
+        decode = np.array([tr.total_ms for tr in traces if a <= tr.stamp < b])
+        sim = _delta(sim_at[i + 1], sim_at[i])
+        rss = [r for t, r in samples if t <= b - t0]
+        out.append({"minutes": f"{i * window / 60:.1f}-{(i + 1) * window / 60:.1f}", "steps": int(stamps.size),
+                    "period_ms_p50_p95": [round(float(np.percentile(gaps, q)), 1) for q in (50, 95)] if gaps.size else None,
+                    "decode_ms_p50_p95": [round(float(np.percentile(decode, q)), 1) for q in (50, 95)] if decode.size else None,
+                    "holds": sim.get("holds", 0), "late_chunks": sim.get("stale_chunks", 0),
+                    "rss_mib": {s: round(v / 1024) for s, v in rss[-1].items()} if rss else None})
+    return out
