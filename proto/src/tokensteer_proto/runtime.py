@@ -97,7 +97,7 @@ class Counters:
             return dict(self._values)
 
 
-def _on_receive_thread(callback: Callable[[Any], None]) -> zenoh.handlers.Callback:
+def on_receive_thread(callback: Callable[[Any], None]) -> zenoh.handlers.Callback:
     """Run `callback` on Zenoh's receive thread. zenoh-python's default runs each callback on a
     Python thread of its own, so a message and the query its sender made after it could be taken
     in out of order (a decode missing the steering put just before its query). Ours only enqueue."""
@@ -263,7 +263,7 @@ class Service:
         """Receive `model` messages on `key`; `handler` (if any) runs on the service thread."""
         inbox: Inbox[M] = Inbox(key, model, fifo, self.counters, self._reject, self._wake, self.clock)
         self._inboxes.append((inbox, handler))
-        self._declared.append(self._session().declare_subscriber(key, _on_receive_thread(lambda s: inbox.push(s.payload.to_bytes()))))
+        self._declared.append(self._session().declare_subscriber(key, on_receive_thread(lambda s: inbox.push(s.payload.to_bytes()))))
         return inbox
 
     def serve(self, key: str, request_model: type[Message] | None, handler: Callable[..., Message | None], *,
@@ -282,7 +282,7 @@ class Service:
             if request_model is None:
                 raise ValueError("a deferred queryable takes a request")
             self._deferred.add(key)
-        self._declared.append(self._session().declare_queryable(key, _on_receive_thread(self._enqueue_query)))
+        self._declared.append(self._session().declare_queryable(key, on_receive_thread(self._enqueue_query)))
 
     def publish(self, key: str, message: Message) -> None:
         """Encode and put a message."""

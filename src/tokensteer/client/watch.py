@@ -14,6 +14,7 @@ from tokensteer_proto import codec
 from tokensteer_proto.errors import DecodeError
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DecodeTrace, DirectionIntent, EpisodeEvent, Message, RobotState
+from tokensteer_proto.runtime import on_receive_thread
 
 from .settings import END_KINDS, TRACE_SETTLE_S
 
@@ -41,7 +42,9 @@ class EpisodeStream:
             raise ValueError(f"unknown topics {unknown}; known: {list(TOPICS)}")
         self._models = {known[t][0]: known[t][1] for t in wanted}
         self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self._subs = [session.declare_subscriber(key, lambda s: self._inbox.put((str(s.key_expr), s.payload.to_bytes())))
+        # on the receive thread: the stream keeps the order the messages arrived in (a sim's
+        # states before its end event), which one Python thread per subscription would not
+        self._subs = [session.declare_subscriber(key, on_receive_thread(lambda s: self._inbox.put((str(s.key_expr), s.payload.to_bytes()))))
                       for key in self._models]
         self.rejected = 0
         """Payloads that did not decode as their key's message."""
