@@ -11,6 +11,7 @@ the numbers go to the report (timings are not asserted on a shared machine).
 from __future__ import annotations
 
 import os
+import signal
 import time
 
 import numpy as np
@@ -33,9 +34,12 @@ def _delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
     return {k: v - before.get(k, 0) for k, v in sorted(after.items()) if v - before.get(k, 0)}
 
 
-@pytest.mark.parametrize("seconds", [pytest.param(30, id="ci", marks=[pytest.mark.timeout(startup_timeout_s() + 300)]),
-                                     pytest.param(LONG_S, marks=[pytest.mark.slow, pytest.mark.timeout(LONG_S + 600)], id="long")])
-def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds: int) -> None:
+@pytest.mark.parametrize(("seconds", "kill_router"), [
+    pytest.param(30, False, id="ci", marks=[pytest.mark.timeout(startup_timeout_s() + 300)]),
+    pytest.param(LONG_S, True, marks=[pytest.mark.slow, pytest.mark.timeout(LONG_S + 600)], id="long")])
+def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds: int, kill_router: bool) -> None:
+    """The long soak also kills the router half-way (SIGKILL from outside): the launcher restarts it
+    on the same port, every session reconnects, and the loop must run and steer again."""
     d = deployment
     pids = {s: d.pid(s) for s in SERVICES}
     t0 = time.time()
@@ -48,8 +52,13 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
     edges = [t0 + window * (i + 1) for i in range(int(seconds // window))]
     sim_at = [before["sim"]]  # the sim's counters at each window's end (holds, late chunks)
     end = t0 + seconds
+    kill_at, killed_at = (t0 + seconds / 2 if kill_router else None), None
     while time.time() < end:
-        time.sleep(min(10.0, max(0.0, end - time.time())))
+        time.sleep(min(10.0, max(0.0, end - time.time()), max(0.0, (kill_at or end) - time.time())))
+        if kill_at is not None and killed_at is None and time.time() >= kill_at:
+            killed_at = time.time()
+            os.kill(d.pid("router"), signal.SIGKILL)
+            d.wait_line("router: restarted", killed_at, timeout_s=120)
         samples.append((time.time() - t0, {s: _rss_kib(pids[s])[0] for s in SERVICES}))
         while len(sim_at) <= len(edges) and time.time() >= edges[len(sim_at) - 1]:
             sim_at.append(d.counters("sim", edges[len(sim_at) - 1]))
@@ -71,6 +80,17 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
     assert len(states) >= seconds, f"the loop stalled: {len(states)} steps in {seconds} s"
     assert steered, "no steering during the soak"
     jitter = np.abs(gaps - PERIOD) * 1000
+    recovery = None
+    if killed_at is not None:
+        later = [m for m in states if m.stamp > killed_at]
+        hold = next((i for i, m in enumerate(later) if m.holding), None)  # the chunks it lost
+        resumed = next((m.stamp for m in later[hold or 0:] if not m.holding), None)
+        assert resumed is not None, "the loop never executed a chunk again after the router restart"
+        assert any(tr.stamp > killed_at for tr in steered), "no steering after the router restart"
+        recovery = {"killed_at_s": round(killed_at - t0, 1),
+                    "restarted_after_s": round(d.wait_line("router: restarted", killed_at, timeout_s=1) - killed_at, 2),
+                    "held_steps": sum(m.holding for m in later if m.stamp <= resumed),
+                    "moving_again_after_s": round(resumed - killed_at, 2)}
     sim = _delta(after["sim"], before["sim"])
     rss1 = {s: _rss_kib(pids[s])[0] for s in SERVICES}
     hours = (t1 - t0) / 3600
@@ -84,6 +104,7 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
                  rss_drift_mib={s: round((rss1[s] - rss0[s]) / 1024, 1) for s in SERVICES},
                  rss_drift_mib_per_h={s: round((rss1[s] - rss0[s]) / 1024 / hours, 1) for s in SERVICES},
                  counters={s: _delta(after[s], before[s]) for s in SERVICES},
+                 router_restart=recovery,
                  windows=_windows(t0, window, states, d.traces.since(t0), sim_at, samples))
 
 
