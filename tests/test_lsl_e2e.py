@@ -27,6 +27,7 @@ from tokensteer_plugin_lsl.testing import Outlet  # noqa: E402
 from tokensteer_proto import codec  # noqa: E402
 from tokensteer_proto.messages import (DIRECTION_VECTORS, DecodeTrace, DirectionIntent, RobotState,  # noqa: E402
                                        SteeringRelease, SteeringTokens)
+from tokensteer_proto.runtime import on_receive_thread  # noqa: E402
 from tokensteer_proto.testing import LAG_S  # noqa: E402
 
 HEADING = math.cos(math.radians(30)) * np.array(DIRECTION_VECTORS["forward"]) + \
@@ -34,8 +35,11 @@ HEADING = math.cos(math.radians(30)) * np.array(DIRECTION_VECTORS["forward"]) + 
 
 
 def _listen(dep: Deployment, key: str, model):
+    """Every message on `key` with its arrival time, taken on Zenoh's receive thread: arrival times of
+    two keys compare in the order their sender published them (a Python thread per subscription, the
+    default, reordered kinematics' last tokens and its release by 2 ms in CI)."""
     got: queue.Queue = queue.Queue()
-    sub = dep.session.declare_subscriber(key, lambda s: got.put((time.time(), codec.decode(s.payload.to_bytes(), model))))
+    sub = dep.session.declare_subscriber(key, on_receive_thread(lambda s: got.put((time.time(), codec.decode(s.payload.to_bytes(), model)))))
     return got, sub
 
 
