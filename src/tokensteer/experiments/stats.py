@@ -23,11 +23,11 @@ LEVEL = 0.95
 ALPHA = 0.05
 RESAMPLES = 9999
 SEED = 0
+"""The bootstrap's and the permutation tests' random seed: a report is the same every time it is made."""
 BOOTSTRAP_MIN_N = 5
 """Fewer values than this get no bootstrap interval: resampling 2-4 values gives intervals far
 narrower than the uncertainty (they cannot reach past the sample's range), so the cell shows the
 value and its n alone."""
-"""The bootstrap's and the permutation tests' random seed: a report is the same every time it is made."""
 
 
 @dataclass(frozen=True)
