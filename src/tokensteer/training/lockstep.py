@@ -11,6 +11,7 @@ jobs run out. An episode's row is the one `Runner.episode` gives for it (`tests/
 from __future__ import annotations
 
 import multiprocessing
+import queue as queues
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Callable, Sequence
@@ -96,7 +97,7 @@ def evaluate_lockstep(cfg: EvalConfig, jobs: Sequence[Job], on_row: Callable[[in
                 try:
                     i, row = done.get(timeout=5.0)
                     break
-                except Exception:  # queue.Empty: a worker that died must not leave us waiting forever
+                except queues.Empty:  # a worker that died must not leave us waiting forever
                     failed = [f for f in futures if f.done() and f.exception() is not None]
                     if failed:
                         raise failed[0].exception()
