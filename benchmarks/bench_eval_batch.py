@@ -66,6 +66,8 @@ def main() -> None:
     settings = [("today (K = 1, render every step)", EveryStep(cfg), 1)] if not args.no_baseline else []
     settings += [(f"K = {k}", runner, k) for k in args.ks]
     for name, r, k in settings:
+        for slot in range(k):  # each slot's env, made once per eval (its renderer's GL context costs ~0.35 s
+            r.env("block_bowl", slot)  # of CPU), is set-up like the model's load: not counted
         res, rows = measure(r, jobs, k)
         stripped = [{key: v for key, v in row.items() if key not in TIMING} for row in rows]
         reference = reference or stripped
