@@ -77,11 +77,13 @@ class PolicySettings(ServiceSettings):
     another) is answered StaleError without decoding: the sim's chunk deadline (0.5 s) would pass
     before a decode finished, and decoding it would delay the fresh query behind it (a backlog
     that never clears on a loaded CPU). None: decode every query."""
-    batch_window_s: float = Field(default=0.005, ge=0.0, le=1.0)
-    """Inference queries of different episodes decode together (`batching.py`): one that arrives
-    while a batch decodes joins it at the next pass, and one that finds the policy idle waits this
-    long for others to share its prefill. 0: one query at a time, each decoded as it comes (no
-    batching)."""
+    batch_window_s: float = Field(default=0.0, ge=0.0, le=1.0)
+    """> 0: inference queries of different episodes decode together (`batching.py`): one that
+    arrives while a batch decodes joins it at the next pass, and one that finds the policy idle
+    waits this long for others to share its prefill (e.g. 0.005 for several robots on one policy).
+    0 (default): one query at a time, each decoded as it comes — for one robot the batched path's
+    window and passes made the decode 1.42x the in-process one, against 1.06x alone (quiet box,
+    `benchmarks/bench_decode_service.py episodes`)."""
     batch_max_rows: int = Field(default=16, ge=1, le=256)
     """Most decodes sharing a pass; more wait their turn (oldest first, within `infer_max_wait_s`)."""
     steering_max_ttl_s: float = Field(default=5.0, gt=0.0, le=60.0)
