@@ -37,7 +37,7 @@ HEADING = math.cos(math.radians(30)) * np.array(DIRECTION_VECTORS["forward"]) + 
 def _listen(dep: Deployment, key: str, model):
     """Every message on `key` with its arrival time, taken on Zenoh's receive thread: arrival times of
     two keys compare in the order their sender published them (a Python thread per subscription, the
-    default, reordered kinematics' last tokens and its release by 2 ms in CI)."""
+    default, reordered kinematics' last tokens and its release by 2 ms in an xdist run)."""
     got: queue.Queue = queue.Queue()
     sub = dep.session.declare_subscriber(key, on_receive_thread(lambda s: got.put((time.time(), codec.decode(s.payload.to_bytes(), model)))))
     return got, sub
