@@ -30,6 +30,12 @@ WINDOW_S = 300.0
 """The long soak's report is per window of this length (the CI one's: thirds of its 30 s)."""
 
 
+def _periods(stamps: np.ndarray) -> np.ndarray:
+    """Seconds between consecutive control steps, not across an episode restart."""
+    gaps = np.diff(stamps)
+    return gaps[gaps < 2.0]
+
+
 def _delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
     return {k: v - before.get(k, 0) for k, v in sorted(after.items()) if v - before.get(k, 0)}
 
@@ -52,13 +58,14 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
     edges = [t0 + window * (i + 1) for i in range(int(seconds // window))]
     sim_at = [before["sim"]]  # the sim's counters at each window's end (holds, late chunks)
     end = t0 + seconds
-    kill_at, killed_at = (t0 + seconds / 2 if kill_router else None), None
+    kill_at, killed_at, restarted_at = (t0 + seconds / 2 if kill_router else None), None, 0.0
     while time.time() < end:
-        time.sleep(min(10.0, max(0.0, end - time.time()), max(0.0, (kill_at or end) - time.time())))
+        next_kill = kill_at if kill_at is not None and killed_at is None else end
+        time.sleep(min(10.0, max(0.0, end - time.time()), max(0.0, next_kill - time.time())))
         if kill_at is not None and killed_at is None and time.time() >= kill_at:
             killed_at = time.time()
             os.kill(d.pid("router"), signal.SIGKILL)
-            d.wait_line("router: restarted", killed_at, timeout_s=120)
+            restarted_at = d.wait_line("router: restarted", killed_at, timeout_s=120)
         samples.append((time.time() - t0, {s: _rss_kib(pids[s])[0] for s in SERVICES}))
         while len(sim_at) <= len(edges) and time.time() >= edges[len(sim_at) - 1]:
             sim_at.append(d.counters("sim", edges[len(sim_at) - 1]))
@@ -72,8 +79,7 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
         assert d.running(s) and d.pid(s) == pids[s], f"{s} exited during the soak"
     states = sorted((m for m in d.states.since(t0) if m.episode_id in episodes and m.stamp <= t1), key=lambda m: (m.stamp))
     stamps = np.array([m.stamp for m in states])
-    gaps = np.diff(stamps)
-    gaps = gaps[gaps < 2.0]  # not across an episode restart
+    gaps = _periods(stamps)
     steered = [tr for tr in d.traces.since(t0) if tr.window_width > 0]
     # the loop keeps running: at least one step a second (15 on an idle machine; this is a check for a
     # stall, the rates go to the report)
@@ -88,7 +94,7 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
         assert resumed is not None, "the loop never executed a chunk again after the router restart"
         assert any(tr.stamp > killed_at for tr in steered), "no steering after the router restart"
         recovery = {"killed_at_s": round(killed_at - t0, 1),
-                    "restarted_after_s": round(d.wait_line("router: restarted", killed_at, timeout_s=1) - killed_at, 2),
+                    "restarted_after_s": round(restarted_at - killed_at, 2),
                     "held_steps": sum(m.holding for m in later if m.stamp <= resumed),
                     "moving_again_after_s": round(resumed - killed_at, 2)}
     sim = _delta(after["sim"], before["sim"])
@@ -116,8 +122,7 @@ def _windows(t0: float, window: float, states: list, traces: list, sim_at: list[
     for i in range(len(sim_at) - 1):
         a, b = t0 + i * window, t0 + (i + 1) * window
         stamps = np.array([m.stamp for m in states if a <= m.stamp < b])
-        gaps = np.diff(stamps)
-        gaps = gaps[gaps < 2.0] * 1000
+        gaps = _periods(stamps) * 1000
         decode = np.array([tr.total_ms for tr in traces if a <= tr.stamp < b])
         sim = _delta(sim_at[i + 1], sim_at[i])
         rss = [r for t, r in samples if t <= b - t0]
