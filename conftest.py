@@ -11,14 +11,3 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before anything imports torch
 
 import tokensteer_sim  # noqa: F401, E402
-
-import pytest  # noqa: E402
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """With pytest-xdist's `--dist loadgroup`, every e2e test runs on one worker, one after another:
-    they start processes and share deployments (the fault suite's, a module's), while the in-process
-    tests are dealt to the workers."""
-    for item in items:
-        if item.get_closest_marker("e2e"):
-            item.add_marker(pytest.mark.xdist_group("e2e"))
