@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -34,6 +33,7 @@ import numpy as np
 from tokensteer_policy.convert.mapping import FULL_SIZE, plan
 from tokensteer_policy.convert.orbax import create_leaf, on_disk
 from tokensteer_policy.convert.openpi import DROID_ACTION_DIM
+from tokensteer_policy.policy_dir import PolicyDir
 
 GB = 1024**3
 
@@ -121,7 +121,7 @@ def main(args: Args) -> int:
     result = {
         "disk_dtype": args.disk_dtype, "out_dtype": args.out_dtype, "chunk_rows": args.chunk_rows,
         "parameters_openpi": sum(math.prod(s) for s in shapes.values()),
-        "output_gb": (dst / "checkpoint" / "model.safetensors").stat().st_size / GB,
+        "output_gb": PolicyDir(dst).weights.stat().st_size / GB,
         "peak_rss_gb": peak, "convert_wall_s": wall,
         "baseline_rss_gb": baseline[1],
         "bound_gb": baseline[1] + (largest_chunk + 2 * largest_out) / GB,

@@ -32,15 +32,16 @@ def main(args: Args) -> dict:
     from tokensteer_proto.fast import FastTokenizer
     import decode_common as bench  # benchmarks/ is on sys.path when this script runs
     from tokensteer_policy.engine import PolicyEngine
+    from tokensteer_policy.policy_dir import PolicyDir
     from tokensteer_policy.settings import PolicySettings
     from tokensteer_policy.testing import make_obs
 
     if args.checkpoint is None:
         settings = PolicySettings(backend="tiny", tiny_dir=Path(tempfile.mkdtemp()) / "tiny", device="cpu")
-        fast_dir = settings.tiny_dir / "fast_tokenizer"
+        fast_dir = PolicyDir(settings.tiny_dir).fast_tokenizer
     else:
         settings = PolicySettings(backend="checkpoint", checkpoint=args.checkpoint, device="cpu")
-        fast_dir = args.checkpoint.parent / "fast_tokenizer"
+        fast_dir = PolicyDir.around(args.checkpoint).fast_tokenizer
     engine = PolicyEngine.from_settings(settings)
     m = engine.model
     steer = bench.steering_from(FastTokenizer.load(fast_dir), engine.horizon, engine.action_dim)

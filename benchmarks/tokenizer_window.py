@@ -86,11 +86,12 @@ def main() -> None:
     candidates = [(f"fitted {v}", norm, lambda v=v: FastTokenizer.fit(norm_chunks, scale=10.0, vocab_size=v))
                   for v in (int(x) for x in args.vocab.split(","))]
     if args.policy:
-        from pathlib import Path
+        from tokensteer_policy.policy_dir import PolicyDir
 
-        stats = json.loads((Path(args.policy) / "checkpoint" / "stats.json").read_text())["action"]
+        policy = PolicyDir(args.policy)
+        stats = policy.read_stats()["action"]
         own = Normalizer("quantile", NormStats(q01=np.array(stats["q01"]), q99=np.array(stats["q99"])), flat.shape[1])
-        candidates.insert(0, (f"policy {args.policy}", own, lambda: FastTokenizer.load(Path(args.policy) / "fast_tokenizer")))
+        candidates.insert(0, (f"policy {args.policy}", own, lambda: FastTokenizer.load(policy.fast_tokenizer)))
     for name, norm, make in candidates:
         tok = make()
         lengths = TokenCoefficients(tok.token_bytes(), tok.min_token).lengths

@@ -6,12 +6,11 @@ import queue
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
 
-from tokensteer_proto import codec, fast, robot
+from tokensteer_proto import codec, fast
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DIRECTION_VECTORS, DirectionIntent, RobotState, ServiceHealth, SteeringRelease, SteeringTokens
 from tokensteer_proto.normalize import Normalizer

@@ -1,5 +1,6 @@
 """The service runtime in one process: handlers, rejections, error isolation, queries, settings."""
 
+import threading
 import time
 
 import numpy as np
@@ -11,7 +12,7 @@ from tokensteer_proto.errors import IntentError
 from tokensteer_proto.messages import DirectionIntent, NormStats, PolicySpec
 from tokensteer_proto.runtime import QueryError, Service
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings
-from tokensteer_proto.testing import peer_settings, unique_namespace, wait_until
+from tokensteer_proto.testing import LAG_S, peer_settings, unique_namespace, wait_until
 
 
 class Recorder(Service):
@@ -61,9 +62,15 @@ class Failing(Service):
 
     def setup(self) -> None:
         self.serve(self.keys.policy_spec, None, self.spec)
-        # slower than a flood, however loaded the machine that sends it (256 queued take 13 s)
-        self.serve(self.keys.policy_infer, DirectionIntent, lambda req: time.sleep(0.05) or req)
+        self.serve(self.keys.policy_infer, DirectionIntent, self.infer)
         self.calls = 0
+        self.gate = threading.Event()
+        """Cleared, `infer` waits for it: a flood sent meanwhile finds the service busy however fast it is."""
+        self.gate.set()
+
+    def infer(self, req: DirectionIntent) -> DirectionIntent:
+        self.gate.wait(LAG_S)
+        return req
 
     def spec(self) -> PolicySpec:
         self.calls += 1
@@ -104,8 +111,10 @@ def test_a_query_flood_is_answered_busy_never_silently_dropped():
             handler = zenoh.handlers.Callback(
                 lambda r: answers.append("ok" if r.ok is not None else r.err.payload.to_string()), lambda: closed.append(1))
             n = 600
+            svc.gate.clear()  # the first query holds the handler until all are sent
             for _ in range(n):
                 peer.session.get(peer.keys.policy_infer, handler, payload=request, timeout=60.0)
+            svc.gate.set()
             assert wait_until(lambda: len(closed) == n, timeout_s=70.0)
             busy = [a for a in answers if a != "ok"]
             counters = svc.counters.snapshot()
@@ -243,8 +252,7 @@ def test_a_deferred_query_is_answered_when_the_service_replies_and_a_refusal_at_
             refused = next(iter(ask("refuse")))
             assert refused.ok is None and refused.err.payload.to_bytes().decode() == "IntentError: refused on purpose"
             first = ask("first")
-            time.sleep(0.2)
-            assert len(svc.held) == 1  # held, not answered
+            wait_until(lambda: len(svc.held) == 1, message="the first query never reached the service")  # held, not answered
             second = ask("second")
             got = [codec.decode(next(iter(h)).ok.payload.to_bytes(), PolicySpec).spec_version for h in (first, second)]
             assert got == ["first", "second"] and svc.counters.snapshot()["replies"] == 2

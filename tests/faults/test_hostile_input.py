@@ -172,7 +172,6 @@ def _legit_windows(d: Deployment, w: int = 2) -> set[tuple[int, ...]]:
 
 def test_schema_valid_hostile_messages_never_steer(deployment: Deployment, measured: Measurements) -> None:
     d = deployment
-    spec = codec.decode(next(iter(d.session.get(d.keys.policy_spec, timeout=WAIT_S))).ok.payload.to_bytes(), PolicySpec)
     started = d.start_episode(seed=21)
     d.wait_for(lambda: any(tr.window_width > 0 for tr in d.traces.since(time.time() - 1)), WAIT_S, "no legit steering")
     legit = next(t for _, t in reversed(d.tokens.items) if t.sender.startswith("kinematics."))

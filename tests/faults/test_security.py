@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -19,7 +18,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
@@ -27,7 +25,7 @@ from tokensteer.secure import OPERATOR, Profile
 from tokensteer_proto import codec
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import (
-    DirectionIntent, EpisodeCommand, EpisodeEvent, LauncherCommand, Observation, RobotState, SteeringTokens,
+    DirectionIntent, EpisodeCommand, EpisodeEvent, LauncherCommand, RobotState, SteeringTokens,
 )
 from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
 from tokensteer_proto.testing import sample_messages

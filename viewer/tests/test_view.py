@@ -7,7 +7,6 @@ from __future__ import annotations
 import collections
 import importlib.util
 import json
-import shutil
 import signal
 import subprocess
 import sys

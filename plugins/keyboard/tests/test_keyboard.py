@@ -6,7 +6,6 @@ import logging
 import os
 import termios
 import threading
-import time
 
 import pytest
 from tokensteer_proto.testing import wait_until

@@ -49,7 +49,7 @@ def test_forced_run_is_one_forward_pass():
 
 
 def test_one_pass_equals_step_by_step_entropies():
-    m1, m2 = FakeModel(), FakeModel()
+    m1 = FakeModel()
     r1 = decode(m1, "o", [4, 5, 6, 7], b=0, w=4, max_len=20, force_prefix=True)
 
     class StepModel(FakeModel):

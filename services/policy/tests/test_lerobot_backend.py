@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from tokensteer_policy.decoder import Sampling, decode
-from tokensteer_policy.grammar import FastGrammar
 from tokensteer_policy.lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from tokensteer_policy.testing import constant_chunk, make_obs
 from tokensteer_policy.policy_dir import weights_file

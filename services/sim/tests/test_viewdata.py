@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import contextlib
-import time
 from collections.abc import Iterator
 
 import numpy as np
-import zenoh
 from tokensteer_proto import codec
 from tokensteer_proto.messages import CameraFrames, SceneState
 from tokensteer_proto.settings import ServiceSettings, ZenohSettings

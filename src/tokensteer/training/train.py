@@ -21,11 +21,14 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tokensteer_policy.policy_dir import PolicyDir
 from tokensteer_proto.robot import ACTION_DIM
+
+if TYPE_CHECKING:
+    import torch
 
 HORIZON = 10
 """Actions per chunk: a training choice, saved as the checkpoint's `chunk_size` (eval reads it there)."""

@@ -13,7 +13,10 @@ embedding is interpolated over the grid, as ViT fine-tuning at a new resolution 
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:
+    import torch
 
 PATCH_KERNEL = "patch_embedding.weight"
 POSITION_EMBEDDING = "position_embedding.weight"

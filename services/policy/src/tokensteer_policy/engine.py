@@ -20,7 +20,6 @@ from tokensteer_proto.normalize import Normalizer
 from .action_codec import ActionCodec, Decoded
 from .batch import decode_batch
 from .decoder import DecodeRequest, DecodeResult, Sampling, decode_request
-from .grammar import FastGrammar
 from .lerobot_backend import CheckpointError, Pi0FastModel, load_policy
 from .steering import TokenCoefficients
 from .policy_dir import LEROBOT_NORMALIZER_GLOB, PolicyDir, lerobot_normalizer_files, read_arch, stats_file as stats_path

@@ -30,7 +30,7 @@ from tokensteer_proto.robot import state_vector
 from .lerobot_batch import BatchedPasses
 from .model import Vocab
 from .policy_dir import CONFIG_FILE, WEIGHTS_FILE, read_arch, weights_file
-from .tiny import SKIP_TOKENS, architecture
+from .tiny import architecture
 
 log = logging.getLogger(__name__)
 
