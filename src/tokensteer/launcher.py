@@ -121,8 +121,12 @@ class Launcher:
         sim_time: bool = False,
         state_file: Path | None = None,
         secure: Profile | None = None,
+        services_connect: list[str] | None = None,
     ) -> None:
         self.definitions = definitions
+        self.services_connect = services_connect
+        """The services connect here instead of to the router (a relay between them and it, e.g.
+        `python -m tokensteer.impair`); the launcher's own session connects to the router."""
         self.interactive = interactive
         """Services that share the launcher's terminal (the keyboard plugin reads /dev/tty)."""
         self.sim_time = sim_time
@@ -235,7 +239,7 @@ class Launcher:
             "TOKENSTEER_NAMESPACE": self.keys.namespace,
             "TOKENSTEER_INSTANCE": definition.name,
             "TOKENSTEER_ZENOH__MODE": "client",
-            "TOKENSTEER_ZENOH__CONNECT": json.dumps(self.router_endpoints),
+            "TOKENSTEER_ZENOH__CONNECT": json.dumps(self.services_connect or self.router_endpoints),
             "PYTHONUNBUFFERED": "1",
         })
         if self.sim_time:

@@ -9,8 +9,11 @@ user has it.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -26,7 +29,7 @@ from tokensteer_proto.errors import DecodeError
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent, Message, RobotState, ServiceHealth, SteeringTokens
 from tokensteer_proto.settings import ZenohSettings
-from tokensteer_proto.testing import LAG_S, unique_namespace, wait_until
+from tokensteer_proto.testing import LAG_S, free_port, unique_namespace, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 PERIOD = 1.0 / 15.0
@@ -43,14 +46,14 @@ WAIT_S = LAG_S
 """How long a test waits for something that takes a second on an idle machine (an event, steering
 coming back): a deadline for a hang, not a timing check."""
 
-def settings(record_root: Path | None = None) -> DeploymentSettings:
+def settings(record_root: Path | None = None, chunk_timeout_s: float = CHUNK_TIMEOUT_S) -> DeploymentSettings:
     """compose.yaml's services with the fault suite's settings: the scripted user steering in a
     loop, the embedded policy, the sim at 15 Hz wall clock (recording under `record_root`, if given)."""
     return DeploymentSettings(
         intent=IntentSetup(plugins=("scripted",), plugin_options={"scripted": {"script": "1.5 left, 0.5 rest", "loop": True,
                                                                                 "rate_hz": 50}}),
-        policy=PolicySetup(infer_max_wait_s=CHUNK_TIMEOUT_S),
-        sim=SimSetup(real_time=True, chunk_timeout_s=CHUNK_TIMEOUT_S, policy_spec_timeout_s=5, record_root=record_root))
+        policy=PolicySetup(infer_max_wait_s=chunk_timeout_s),
+        sim=SimSetup(real_time=True, chunk_timeout_s=chunk_timeout_s, policy_spec_timeout_s=5, record_root=record_root))
 
 
 class Recorder:
@@ -75,16 +78,40 @@ class Recorder:
         self._sub.undeclare()
 
 
+class ImpairedLink:
+    """`python -m tokensteer.impair` between the services and the router (a process of its own):
+    `set("delay 20 5")` changes the link, every service's traffic crosses it."""
+
+    def __init__(self) -> None:
+        self.router_port, port = free_port(), free_port()
+        self._proc = subprocess.Popen([sys.executable, "-m", "tokensteer.impair", str(port), str(self.router_port)],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.endpoint = json.loads(self._proc.stdout.readline())["listening"]
+
+    def set(self, command: str) -> dict:
+        self._proc.stdin.write(command + "\n")
+        self._proc.stdin.flush()
+        reply = json.loads(self._proc.stdout.readline())
+        assert "error" not in reply, reply
+        return reply
+
+    def close(self) -> None:
+        self._proc.stdin.close()  # the relay ends with its stdin
+        self._proc.wait(timeout=10)
+
+
 class Deployment:
     """A running deployment and what it said."""
 
-    def __init__(self, state_dir: Path, *, record: bool = False) -> None:
+    def __init__(self, state_dir: Path, *, record: bool = False, link: ImpairedLink | None = None,
+                 chunk_timeout_s: float = CHUNK_TIMEOUT_S) -> None:
         self.lines: list[str] = []
         os.environ["TOKENSTEER_STATE_DIR"] = str(state_dir)  # the launcher's log directory
         self.record_root = state_dir / "episodes"
         # recording: the sim imports LeRobot's dataset writer, minutes more to start on a loaded machine
-        definitions = service_definitions(settings(self.record_root if record else None), REPO / "compose.yaml")
-        self.launcher = Launcher(definitions, namespace=unique_namespace("faults"), report=self._report)
+        definitions = service_definitions(settings(self.record_root if record else None, chunk_timeout_s), REPO / "compose.yaml")
+        routed = {} if link is None else {"router_listen": f"tcp/127.0.0.1:{link.router_port}", "services_connect": [link.endpoint]}
+        self.launcher = Launcher(definitions, namespace=unique_namespace("faults"), report=self._report, **routed)
         self.keys: Keys = self.launcher.keys
         self.launcher.start()
         self._stop = threading.Event()
