@@ -129,8 +129,16 @@ def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_tim
         probe = Probe(z, keys)
         dep.policy_spec()
 
-        def start(seed: int) -> None:
-            dep.start_episode("block_bowl", seed, max_steps=100_000)
+        def start(seed: int, stepping_s: float = 1.0, deadline_s: float = 120.0) -> None:
+            """Start an episode and return once it has stepped `stepping_s` (a press before the
+            sim steps measures the episode's start, not the latency)."""
+            started = dep.start_episode("block_bowl", seed, max_steps=100_000)
+            end = time.monotonic() + deadline_s
+            while sum(s.episode_id == started.episode_id for s in probe.states) < stepping_s * 15:
+                if time.monotonic() > end:
+                    raise TimeoutError(f"episode {started.episode_id} did not step within {deadline_s:.0f} s")
+                time.sleep(0.05)
+                probe.pump()
 
         start(0)
         for _ in range(50):  # the echo is up when it answers
@@ -139,7 +147,6 @@ def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_tim
                 break
             except queue.Empty:
                 continue
-        time.sleep(2.0)
         rows, rtts, episodes_ended = [], [], 0
         for i in range(presses):
             direction = "forward" if i % 2 == 0 else "back"
@@ -147,7 +154,6 @@ def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_tim
             if len(probe.ends) > episodes_ended:  # the policy finished the task (or it timed out): a new one
                 episodes_ended = len(probe.ends)
                 start(i + 1)
-                time.sleep(1.0)
             time.sleep(rng.uniform(0.7, 1.5))
             rtts += [probe.round_trip() for _ in range(5)]
             key_at = time.time()

@@ -134,11 +134,18 @@ def _one_way_zenoh(router: list[str], keys: Keys, n: int = 200) -> np.ndarray:
     with zenoh.open(conf()) as a, zenoh.open(conf()) as b:
         key = f"{keys.prefix}/bench/oneway"
         sub = b.declare_subscriber(key, lambda s: got.put((time.time(), float(s.payload.to_bytes()[:20]))))
-        time.sleep(0.3)
+
+        def probe() -> bool:  # the route is up once a put arrives
+            a.put(key, f"{time.time():.6f}".ljust(100).encode())
+            return not got.empty()
+
+        wait_until(probe, message="no put reached the subscriber", interval_s=0.05)
+        while not got.empty():
+            got.get()
         for _ in range(n):
             a.put(key, f"{time.time():.6f}".ljust(100).encode())
-            time.sleep(0.005)
-        time.sleep(0.2)
+            time.sleep(0.005)  # the sending rate
+        wait_until(lambda: got.qsize() >= n, message=lambda: f"{got.qsize()} of {n} puts arrived")
         sub.undeclare()
     lat = []
     while not got.empty():
