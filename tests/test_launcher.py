@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,6 +18,7 @@ import zenoh
 
 from tokensteer.definitions import load_definitions
 from tokensteer_proto.settings import ZenohSettings, startup_timeout_s
+from tokensteer_proto.testing import wait_until
 
 pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
 
@@ -178,14 +180,34 @@ def test_restart_on_request_replaces_one_process_and_keeps_the_router(tmp_path):
         assert [r["service"] for r in json.loads(up.cli("status", "--json"))] == ["echo"]
         refused = subprocess.run([*TOKENSTEER, "restart", "nosuch"], cwd=REPO, env=up.env, capture_output=True, text=True, timeout=60)
         assert refused.returncode == 1 and "LaunchError: unknown service 'nosuch'" in refused.stderr
-        # the router killed from outside: the launcher brings it back on the same port, the service reconnects
-        os.kill(before["pids"]["router"], signal.SIGKILL)
-        up.wait_for(r"router: restarted, pid", timeout_s=30)
-        assert up.state()["router"] == before["router"]
-        deadline = time.monotonic() + 30
-        while [r["service"] for r in json.loads(up.cli("status", "--json"))] != ["echo"]:
-            assert time.monotonic() < deadline, "the service never reconnected to the restarted router"
-            time.sleep(0.5)
+        _kill_the_router_and_see_it_back(up, before)
+    finally:
+        up.proc.send_signal(signal.SIGINT)
+        assert up.proc.wait(timeout=30) == 0
+
+
+def _kill_the_router_and_see_it_back(up: Up, before: dict) -> None:
+    """The router killed from outside: the launcher brings it back on the same port, the service reconnects."""
+    os.kill(before["pids"]["router"], signal.SIGKILL)
+    up.wait_for(r"router: restarted, pid", timeout_s=30)
+    assert up.state()["router"] == before["router"]
+    wait_until(lambda: [r["service"] for r in json.loads(up.cli("status", "--json"))] == ["echo"], 30,
+               "the service never reconnected to the restarted router", interval_s=0.5)
+
+
+ZENOHD = os.environ.get("TOKENSTEER_ZENOHD") or shutil.which("zenohd")
+
+
+@pytest.mark.skipif(ZENOHD is None, reason="no zenohd here (not on PyPI: `cargo install zenohd --version <eclipse-zenoh's>`, "
+                                           "or TOKENSTEER_ZENOHD=PATH)")
+def test_zenohd_as_the_router_is_restarted_on_its_port_and_the_service_reconnects(tmp_path):
+    up = Up(tmp_path, "--zenohd", str(ZENOHD), compose=REPO / "tests/support/compose.echo.yaml")
+    try:
+        up.wait_for(r"router \(zenohd\) listening on tcp/127\.0\.0\.1:\d+", timeout_s=60)
+        up.wait_for(r"\] up; ", timeout_s=UP_S)
+        before = up.state()
+        assert [r["service"] for r in json.loads(up.cli("status", "--json"))] == ["echo"]
+        _kill_the_router_and_see_it_back(up, before)
     finally:
         up.proc.send_signal(signal.SIGINT)
         assert up.proc.wait(timeout=30) == 0

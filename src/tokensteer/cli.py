@@ -61,6 +61,7 @@ def up(
     keyboard: Annotated[bool, typer.Option(help="Steer from this terminal: the intent service runs the keyboard plugin here.")] = False,
     secure: Annotated[bool, typer.Option(help="Secured profile: TLS, a login per service, deny-by-default ACL (docs/security.md).")] = False,
     policy: Annotated[Optional[Path], typer.Option(help="Policy directory to serve (checkpoint/, text_tokenizer/, fast_tokenizer/; e.g. one `tokensteer convert openpi` wrote); default: the embedded policy.")] = None,
+    zenohd: Annotated[Optional[Path], typer.Option(help="Run this zenohd binary as the router instead of the Python one (same port rules, restarted the same way; not with --secure).")] = None,
 ) -> None:
     """Start every service as a local process and supervise them until Ctrl-C or `tokensteer down`."""
     from .client import DeploymentSettings, IntentSetup, service_definitions
@@ -88,7 +89,7 @@ def up(
         report(f"secured: TLS, usrpwd logins and a deny-by-default ACL in {profile.directory}")
     launcher = Launcher(definitions, namespace=namespace, router_listen=f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}",
                         startup_timeout_s=timeout, report=report, interactive=frozenset({"intent"} if keyboard else ()),
-                        state_file=_state_file(), secure=profile)
+                        state_file=_state_file(), secure=profile, zenohd=zenohd)
     code = 0
     try:
         launcher.start()

@@ -17,11 +17,13 @@ from concurrent.futures import Future
 import os
 import queue
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -33,6 +35,7 @@ from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import LauncherCommand, LauncherEvent
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.settings import startup_timeout_s as default_startup_timeout_s
+from tokensteer_proto.testing import free_port
 
 from .definitions import ServiceDefinition
 from .secure import OPERATOR, Profile
@@ -102,6 +105,15 @@ def _last_line(log: Path) -> str:
     return lines[-1][:500] if lines else "(empty log)"
 
 
+def _accepts(host: str, port: int) -> bool:
+    """Does something accept TCP connections on host:port?"""
+    try:
+        with socket.create_connection((host, port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
 def client_settings(router: list[str]) -> ZenohSettings:
     return ZenohSettings(mode="client", connect=router)
 
@@ -122,8 +134,14 @@ class Launcher:
         state_file: Path | None = None,
         secure: Profile | None = None,
         services_connect: list[str] | None = None,
+        zenohd: Path | None = None,
     ) -> None:
+        if zenohd is not None and secure is not None:
+            raise LaunchError("the secured profile configures the Python router only; run zenohd without --secure")
         self.definitions = definitions
+        self.zenohd = zenohd
+        """Run this `zenohd` binary as the router (on `router_listen`'s port, a free one if 0)
+        instead of the Python router; restarted on the same port like it."""
         self.services_connect = services_connect
         """The services connect here instead of to the router (a relay between them and it, e.g.
         `python -m tokensteer.impair`); the launcher's own session connects to the router."""
@@ -221,6 +239,9 @@ class Launcher:
     def _start_router(self) -> None:
         log = open(self.log_dir / "router.log", "a")
         listen = self.router_endpoints[0] if self.router_endpoints else self.router_listen  # a restart keeps the port
+        if self.zenohd is not None:
+            self._start_zenohd(listen, log)
+            return
         env = {**os.environ, **(self.secure.router_env() if self.secure else {})}
         self._router = subprocess.Popen(
             [sys.executable, "-m", "tokensteer.router", listen], env=env,
@@ -232,6 +253,25 @@ class Launcher:
         except (ValueError, KeyError) as exc:
             raise LaunchError(f"router did not start ({_describe_exit(self._router.poll())}); see {self.log_dir / 'router.log'}") from exc
         self.report(f"router listening on {', '.join(self.router_endpoints)}")
+
+    def _start_zenohd(self, listen: str, log: Any) -> None:
+        """zenohd on 127.0.0.1: it prints no endpoint line, so the port is chosen here (if 0) and the
+        router is up once it accepts a TCP connection."""
+        host, _, port = listen.rpartition(":")
+        if not host.startswith("tcp/"):
+            raise LaunchError(f"zenohd listens on tcp/HOST:PORT here, not {listen!r}")
+        port = port if port != "0" else str(free_port())
+        listen = f"{host}:{port}"
+        self._router = subprocess.Popen(
+            [str(self.zenohd), "--no-multicast-scouting", "-l", listen], stdout=log, stderr=log, text=True,
+            preexec_fn=_die_with_parent, start_new_session=True)
+        deadline = time.monotonic() + 30.0
+        while not _accepts(host.removeprefix("tcp/"), int(port)):
+            if self._router.poll() is not None or time.monotonic() > deadline:
+                raise LaunchError(f"zenohd did not start ({_describe_exit(self._router.poll())}); see {self.log_dir / 'router.log'}")
+            time.sleep(0.05)
+        self.router_endpoints = [listen]
+        self.report(f"router (zenohd) listening on {listen}")
 
     def _environment(self, definition: ServiceDefinition) -> dict[str, str]:
         env = {**os.environ, **definition.environment}

@@ -27,7 +27,8 @@ from tokensteer.launcher import Launcher
 from tokensteer_proto import codec
 from tokensteer_proto.errors import DecodeError
 from tokensteer_proto.keys import Keys
-from tokensteer_proto.messages import DecodeTrace, EpisodeCommand, EpisodeEvent, Message, RobotState, ServiceHealth, SteeringTokens
+from tokensteer_proto.messages import (DecodeTrace, DirectionIntent, EpisodeCommand, EpisodeEvent, Message, RobotState,
+                                      ServiceHealth, SteeringTokens)
 from tokensteer_proto.settings import ZenohSettings
 from tokensteer_proto.testing import LAG_S, free_port, unique_namespace, wait_until
 
@@ -46,11 +47,19 @@ WAIT_S = LAG_S
 """How long a test waits for something that takes a second on an idle machine (an event, steering
 coming back): a deadline for a hang, not a timing check."""
 
-def settings(record_root: Path | None = None, chunk_timeout_s: float = CHUNK_TIMEOUT_S) -> DeploymentSettings:
+SCRIPT = "1.5 left, 0.5 rest"
+"""The suite's user: left for 1.5 s, a rest, again (the hostile-direction checks rely on one direction)."""
+PERSON_SCRIPT = ("0.8 left, 0.4 rest, 1.6 forward, 1.0 rest, 0.3 left, 0.5 right, 0.6 rest, 2.4 back, 1.8 rest, "
+                 "0.5 forward, 0.2 rest, 0.5 forward, 3.0 rest, 1.2 right, 0.4 left, 0.8 rest")
+"""A person at the keys (the long soak's user): bursts short and long, releases, a direction changed
+without a release, a double tap, long rests — 17 s, looped."""
+
+
+def settings(record_root: Path | None = None, chunk_timeout_s: float = CHUNK_TIMEOUT_S, script: str = SCRIPT) -> DeploymentSettings:
     """compose.yaml's services with the fault suite's settings: the scripted user steering in a
     loop, the embedded policy, the sim at 15 Hz wall clock (recording under `record_root`, if given)."""
     return DeploymentSettings(
-        intent=IntentSetup(plugins=("scripted",), plugin_options={"scripted": {"script": "1.5 left, 0.5 rest", "loop": True,
+        intent=IntentSetup(plugins=("scripted",), plugin_options={"scripted": {"script": script, "loop": True,
                                                                                 "rate_hz": 50}}),
         policy=PolicySetup(infer_max_wait_s=chunk_timeout_s),
         sim=SimSetup(real_time=True, chunk_timeout_s=chunk_timeout_s, policy_spec_timeout_s=5, record_root=record_root))
@@ -104,14 +113,16 @@ class Deployment:
     """A running deployment and what it said."""
 
     def __init__(self, state_dir: Path, *, record: bool = False, link: ImpairedLink | None = None,
-                 chunk_timeout_s: float = CHUNK_TIMEOUT_S) -> None:
+                 chunk_timeout_s: float = CHUNK_TIMEOUT_S, script: str = SCRIPT) -> None:
         self.lines: list[str] = []
         os.environ["TOKENSTEER_STATE_DIR"] = str(state_dir)  # the launcher's log directory
         self.record_root = state_dir / "episodes"
         # recording: the sim imports LeRobot's dataset writer, minutes more to start on a loaded machine
-        definitions = service_definitions(settings(self.record_root if record else None, chunk_timeout_s), REPO / "compose.yaml")
+        definitions = service_definitions(settings(self.record_root if record else None, chunk_timeout_s, script), REPO / "compose.yaml")
         routed = {} if link is None else {"router_listen": f"tcp/127.0.0.1:{link.router_port}", "services_connect": [link.endpoint]}
-        self.launcher = Launcher(definitions, namespace=unique_namespace("faults"), report=self._report, **routed)
+        zenohd = os.environ.get("TOKENSTEER_ZENOHD")  # the suite over zenohd instead of the Python router
+        self.launcher = Launcher(definitions, namespace=unique_namespace("faults"), report=self._report,
+                                 zenohd=Path(zenohd) if zenohd else None, **routed)
         self.keys: Keys = self.launcher.keys
         self.launcher.start()
         self._stop = threading.Event()
@@ -264,6 +275,31 @@ def _restored(request) -> Iterator[None]:
 def recording_deployment(tmp_path_factory) -> Iterator[Deployment]:
     """The same with the sim recording every episode as a LeRobotDataset."""
     yield from _deployment(tmp_path_factory.mktemp("state-rec"), record=True)
+
+
+def presses(intents: list[DirectionIntent]) -> list[DirectionIntent]:
+    """The intent service's presses: an active intent after an inactive one (or the first), or one
+    whose direction changed, oldest first."""
+    out: list[DirectionIntent] = []
+    last: DirectionIntent | None = None
+    for m in sorted(intents, key=lambda m: m.stamp):
+        if m.active and (last is None or not last.active or last.direction != m.direction):
+            out.append(m)
+        last = m
+    return out
+
+
+def key_to_action_ms(intents: list[DirectionIntent], states: list[RobotState]) -> list[tuple[float, float | None]]:
+    """(press stamp, ms to the first control step steered its way — None if none came before the
+    next press) for every press."""
+    marks = presses(intents)
+    ordered = sorted(states, key=lambda s: s.stamp)
+    out: list[tuple[float, float | None]] = []
+    for m, nxt in zip(marks, [*marks[1:], None]):
+        until = nxt.stamp if nxt is not None else float("inf")
+        act = next((s.stamp for s in ordered if m.stamp <= s.stamp < until and s.steered and s.direction == m.direction), None)
+        out.append((m.stamp, None if act is None else (act - m.stamp) * 1e3))
+    return out
 
 
 class Measurements:

@@ -28,7 +28,7 @@ import pytest
 
 from tokensteer_proto.messages import DirectionIntent, RobotState
 
-from .conftest import WAIT_S, Deployment, ImpairedLink, Measurements, Recorder, _deployment
+from .conftest import WAIT_S, Deployment, ImpairedLink, Measurements, Recorder, _deployment, key_to_action_ms
 
 pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
 
@@ -53,16 +53,6 @@ def link() -> Iterator[ImpairedLink]:
 @pytest.fixture(scope="module")
 def impaired(tmp_path_factory, link: ImpairedLink) -> Iterator[Deployment]:
     yield from _deployment(tmp_path_factory.mktemp("state-net"), link=link, chunk_timeout_s=CHUNK_TIMEOUT_S)
-
-
-def _presses(intents: list[DirectionIntent]) -> list[float]:
-    """The intent service's stamps of each press: an active intent after an inactive one (or the first)."""
-    out, active = [], False
-    for m in sorted(intents, key=lambda m: m.stamp):
-        if m.active and not active:
-            out.append(m.stamp)
-        active = m.active
-    return out
 
 
 def _held_runs(states: list[RobotState]) -> int:
@@ -102,16 +92,13 @@ def test_a_bad_link_holds_the_arm_moves_nothing_unasked_and_steering_comes_back(
     bh_start = windows[-1][1]
     must_hold = [s for s in states if bh_start + EXECUTE_S + CHUNK_TIMEOUT_S + 0.2 <= s.stamp <= bh_start + BLACKHOLE_S]
     assert all(s.holding for s in must_hold), "the arm moved while no chunk could cross the link"
-    presses = _presses(intents.since(0))
+    latencies = key_to_action_ms(intents.since(0), states)
     t_end = windows[-1][2]
     assert d.counters("sim", t_end).get("invalid_chunks", 0) == d.counters("sim", windows[0][1]).get("invalid_chunks", 0)
 
     for i, (name, start, end, stats) in enumerate(windows):
         inside = [s for s in states if start <= s.stamp < end]
-        lat = []
-        for p in (p for p in presses if start <= p < end):
-            act = next((s.stamp for s in states if s.stamp >= p and s.steered), None)
-            lat.append(None if act is None else (act - p) * 1e3)
+        lat = [ms for at, ms in latencies if start <= at < end]
         done = np.array([x for x in lat if x is not None])
         relayed = (windows[i + 1][3] if i + 1 < len(windows) else final)
         measured.add(f"bad network: {name}", "nothing unasked moves; holds when chunks are late; steering back after",
@@ -123,4 +110,4 @@ def test_a_bad_link_holds_the_arm_moves_nothing_unasked_and_steering_comes_back(
                      key_to_action_ms_p50_p95=[round(float(np.percentile(done, q)), 1) for q in (50, 95)] if done.size else None,
                      relay_chunks=relayed["chunks"] - stats["chunks"], relay_lost=relayed["lost"] - stats["lost"],
                      relay_held=relayed["held"] - stats["held"])
-    assert presses, "the scripted user never pressed"
+    assert latencies, "the scripted user never pressed"

@@ -2,7 +2,9 @@
 
 The CI variant runs 30 s of wall clock (the sim has no faster-than-real-time clock in the full
 loop yet); the long one is `slow`: `TOKENSTEER_SOAK_S=1800 ./run test tests/faults/test_soak.py -m slow -s`
-(30 min by default). Both report RSS drift per service, the control loop's period jitter (from
+(30 min by default), with a person-like user (`PERSON_SCRIPT`: bursts, releases, direction
+changes) instead of the suite's left-and-rest, and key -> first steered action (from the intent
+service's DirectionIntent) per 5-minute window. Both report RSS drift per service, the control loop's period jitter (from
 the sim's RobotState stamps, one per control step), late and invalid chunks, holds, and every
 service's counters over the run. Asserted: nobody exits, the loop keeps running and steering;
 the numbers go to the report (timings are not asserted on a shared machine).
@@ -13,13 +15,16 @@ from __future__ import annotations
 import os
 import signal
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from tokensteer_proto.settings import startup_timeout_s
 
-from .conftest import PERIOD, Deployment, Measurements
+from tokensteer_proto.messages import DirectionIntent
+
+from .conftest import PERIOD, PERSON_SCRIPT, Deployment, Measurements, Recorder, _deployment, key_to_action_ms
 from .test_hostile_input import _rss_kib
 
 pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
@@ -40,13 +45,21 @@ def _delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
     return {k: v - before.get(k, 0) for k, v in sorted(after.items()) if v - before.get(k, 0)}
 
 
+@pytest.fixture(scope="module")
+def person_deployment(tmp_path_factory) -> Iterator[Deployment]:
+    """The suite's deployment with a person-like user at the keys (`PERSON_SCRIPT`)."""
+    yield from _deployment(tmp_path_factory.mktemp("state-person"), script=PERSON_SCRIPT)
+
+
 @pytest.mark.parametrize(("seconds", "kill_router"), [
     pytest.param(30, False, id="ci", marks=[pytest.mark.timeout(startup_timeout_s() + 300)]),
-    pytest.param(LONG_S, True, marks=[pytest.mark.slow, pytest.mark.timeout(LONG_S + 600)], id="long")])
-def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds: int, kill_router: bool) -> None:
-    """The long soak also kills the router half-way (SIGKILL from outside): the launcher restarts it
-    on the same port, every session reconnects, and the loop must run and steer again."""
-    d = deployment
+    pytest.param(LONG_S, True, marks=[pytest.mark.slow, pytest.mark.timeout(LONG_S + startup_timeout_s() + 600)], id="long")])
+def test_soak_full_loop(request, measured: Measurements, seconds: int, kill_router: bool) -> None:
+    """The long soak has a person-like user (bursts, releases, direction changes) and kills the
+    router half-way (SIGKILL from outside): the launcher restarts it on the same port, every session
+    reconnects, and the loop must run and steer again. Key -> first steered action is reported per window."""
+    d: Deployment = request.getfixturevalue("person_deployment" if kill_router else "deployment")
+    intents = Recorder(d.session, d.keys.intent_direction, DirectionIntent)
     pids = {s: d.pid(s) for s in SERVICES}
     t0 = time.time()
     before = {s: d.counters(s, t0) for s in SERVICES}
@@ -74,6 +87,7 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
             episodes.append(d.command(action="start", task="block_bowl", seed=31 + len(episodes), max_steps=100_000).episode_id)
     d.command(action="stop")
     t1 = time.time()
+    intents.close()
     after = {s: d.counters(s, t1) for s in SERVICES}  # each service's first heartbeat after the soak
     for s in SERVICES:
         assert d.running(s) and d.pid(s) == pids[s], f"{s} exited during the soak"
@@ -111,24 +125,33 @@ def test_soak_full_loop(deployment: Deployment, measured: Measurements, seconds:
                  rss_drift_mib_per_h={s: round((rss1[s] - rss0[s]) / 1024 / hours, 1) for s in SERVICES},
                  counters={s: _delta(after[s], before[s]) for s in SERVICES},
                  router_restart=recovery,
-                 windows=_windows(t0, window, states, d.traces.since(t0), sim_at, samples))
+                 windows=_windows(t0, window, states, d.traces.since(t0), sim_at, samples,
+                                  key_to_action_ms([m for m in intents.since(t0) if m.stamp <= t1], states)))
+
+
+def _percentiles(values: np.ndarray) -> list[float] | None:
+    return [round(float(np.percentile(values, q)), 1) for q in (50, 95)] if values.size else None
 
 
 def _windows(t0: float, window: float, states: list, traces: list, sim_at: list[dict[str, int]],
-             samples: list[tuple[float, dict[str, int]]]) -> list[dict[str, object]]:
-    """The soak window by window: control period and decode time (p50/p95), steps, holds and late
-    chunks, and each service's RSS at the window's end — a drift or a slowdown shows as a trend."""
+             samples: list[tuple[float, dict[str, int]]], latencies: list[tuple[float, float | None]]) -> list[dict[str, object]]:
+    """The soak window by window: key -> first steered action, control period and decode time
+    (p50/p95), steps, holds and late chunks, and each service's RSS at the window's end — a drift
+    or a slowdown shows as a trend."""
     out = []
     for i in range(len(sim_at) - 1):
         a, b = t0 + i * window, t0 + (i + 1) * window
         stamps = np.array([m.stamp for m in states if a <= m.stamp < b])
         gaps = _periods(stamps) * 1000
         decode = np.array([tr.total_ms for tr in traces if a <= tr.stamp < b])
+        pressed = [ms for at, ms in latencies if a <= at < b]
+        acted = np.array([ms for ms in pressed if ms is not None])
         sim = _delta(sim_at[i + 1], sim_at[i])
         rss = [r for t, r in samples if t <= b - t0]
         out.append({"minutes": f"{i * window / 60:.1f}-{(i + 1) * window / 60:.1f}", "steps": int(stamps.size),
-                    "period_ms_p50_p95": [round(float(np.percentile(gaps, q)), 1) for q in (50, 95)] if gaps.size else None,
-                    "decode_ms_p50_p95": [round(float(np.percentile(decode, q)), 1) for q in (50, 95)] if decode.size else None,
+                    "presses": len(pressed), "presses_never_acted": len(pressed) - int(acted.size),
+                    "key_to_action_ms_p50_p95": _percentiles(acted),
+                    "period_ms_p50_p95": _percentiles(gaps), "decode_ms_p50_p95": _percentiles(decode),
                     "holds": sim.get("holds", 0), "late_chunks": sim.get("stale_chunks", 0),
                     "rss_mib": {s: round(v / 1024) for s, v in rss[-1].items()} if rss else None})
     return out
