@@ -6,7 +6,7 @@ import pytest
 
 from tokensteer_proto import codec
 from tokensteer_proto.errors import DecodeError
-from tokensteer_proto.messages import MESSAGE_TYPES, DirectionIntent, Observation, PolicySpec, SteeringTokens
+from tokensteer_proto.messages import MESSAGE_TYPES, DecodeTrace, DirectionIntent, Observation, PolicySpec, SteeringTokens
 from tokensteer_proto.testing import sample_messages
 
 SAMPLES = sample_messages()
@@ -78,6 +78,20 @@ def test_nan_in_array_is_rejected():
     env["m"]["vector"]["b"] = np.array([np.nan, 0, 1.0]).tobytes()
     with pytest.raises(DecodeError):
         codec.decode(_repack(env), DirectionIntent)
+
+
+def test_an_undefined_entropy_crosses_the_wire_as_nan_and_infinity_never():
+    """DecodeTrace's entropies may be NaN ("undefined": no probability in the action range), so a
+    report can leave them out instead of reading 0, i.e. certainty; infinity is still refused."""
+    trace = next(m for m in SAMPLES if isinstance(m, DecodeTrace))
+    n = len(trace.ids)
+    undefined = trace.model_copy(update={"entropy_action": np.r_[np.nan, np.ones(n - 1)]})
+    back = codec.decode(codec.encode(undefined), DecodeTrace)
+    assert np.isnan(back.entropy_action[0]) and np.array_equal(back.entropy_action[1:], np.ones(n - 1))
+    env = _envelope(trace)
+    env["m"]["entropy_full"]["b"] = np.r_[np.inf, np.ones(n - 1)].tobytes()
+    with pytest.raises(DecodeError, match="infinity"):
+        codec.decode(_repack(env), DecodeTrace)
 
 
 def test_nan_scalar_is_rejected():

@@ -2,7 +2,8 @@
 
 `Array(dtype, shape)` is a type annotation: `shape` entries are ints (fixed) or None (any length,
 up to `max_len`). Values are converted to the declared dtype only when that cast is safe (never
-from strings, objects or floats to ints), shape-checked, checked finite, and frozen read-only.
+from strings, objects or floats to ints), shape-checked, checked finite (`allow_nan`: NaN may
+stand for "undefined", infinity never), and frozen read-only.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ ALLOWED_DTYPES = frozenset(np.dtype(d) for d in ("bool", "uint8", "int32", "int6
 
 
 class _ArraySpec:
-    def __init__(self, dtype: str, shape: tuple[int | None, ...], max_len: int) -> None:
+    def __init__(self, dtype: str, shape: tuple[int | None, ...], max_len: int, allow_nan: bool = False) -> None:
         self.dtype = np.dtype(dtype)
+        self.allow_nan = allow_nan
         if self.dtype not in ALLOWED_DTYPES:
             raise ValueError(f"dtype {self.dtype} is not in the wire allowlist")
         self.shape = shape
@@ -45,7 +47,9 @@ class _ArraySpec:
                     {"s": value.shape, "spec": self.shape, "m": self.max_len},
                 )
         if self.dtype.kind == "f" and not np.all(np.isfinite(value)):
-            raise PydanticCustomError("array_finite", "array holds NaN or infinity", {})
+            if not self.allow_nan or np.any(np.isinf(value)):
+                raise PydanticCustomError("array_finite", "array holds NaN or infinity" if not self.allow_nan
+                                          else "array holds infinity", {})
         value = np.array(value, copy=True, order="C")
         value.flags.writeable = False
         return value
@@ -56,6 +60,7 @@ class _ArraySpec:
         )
 
 
-def Array(dtype: str, shape: tuple[int | None, ...], max_len: int = 4096) -> Any:
-    """Annotation for a numpy array field of `dtype` and `shape` (None = free axis, at most `max_len`)."""
-    return Annotated[np.ndarray, _ArraySpec(dtype, shape, max_len)]
+def Array(dtype: str, shape: tuple[int | None, ...], max_len: int = 4096, *, allow_nan: bool = False) -> Any:
+    """Annotation for a numpy array field of `dtype` and `shape` (None = free axis, at most `max_len`);
+    `allow_nan` for a float field whose NaN means "undefined" (never for one that drives motion)."""
+    return Annotated[np.ndarray, _ArraySpec(dtype, shape, max_len, allow_nan)]

@@ -325,10 +325,11 @@ class DecodeTrace(Message):
     step: Annotated[int, Field(ge=0)]
     ids: Array("int64", (None,), max_len=MAX_TOKENS)
     forced: Array("bool", (None,), max_len=MAX_TOKENS)
-    entropy_action: Array("float64", (None,), max_len=MAX_TOKENS)
-    """Entropy (nats) of the model's distribution renormalised over the action-token range."""
-    entropy_full: Array("float64", (None,), max_len=MAX_TOKENS)
-    """Entropy (nats) over the whole vocabulary."""
+    entropy_action: Array("float64", (None,), max_len=MAX_TOKENS, allow_nan=True)
+    """Entropy (nats) of the model's distribution renormalised over the action-token range; NaN where
+    it is undefined (no probability left in that range), never 0, which would read as certainty."""
+    entropy_full: Array("float64", (None,), max_len=MAX_TOKENS, allow_nan=True)
+    """Entropy (nats) over the whole vocabulary (NaN where undefined)."""
     masked_mass: Array("float64", (None,), max_len=MAX_TOKENS) | None = None
     """Probability mass removed by the grammar constraint at each step."""
     window_start: Annotated[int, Field(ge=0, le=MAX_TOKENS)] = 0

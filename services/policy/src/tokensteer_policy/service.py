@@ -298,7 +298,7 @@ class PolicyService(Service):
         n = min(len(r.fast_ids), MAX_TOKENS)
         return self.message(
             DecodeTrace, episode_id=obs.episode_id, step=obs.step, ids=r.fast_ids[:n], forced=r.forced[:n],
-            entropy_action=np.nan_to_num(r.entropy_action[:n]), entropy_full=np.nan_to_num(r.entropy_full[:n]),
+            entropy_action=r.entropy_action[:n], entropy_full=r.entropy_full[:n],
             masked_mass=r.masked_mass[:n] if r.allowed else None, window_start=r.window_start,
             window_width=r.window_width, rule=r.rule, valid=c.valid, reason=c.reason, spec_version=version,
             prefill_ms=r.prefill_ms, per_token_ms=r.per_token_ms, total_ms=r.total_ms,
