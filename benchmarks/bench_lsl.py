@@ -6,7 +6,7 @@ trip and a raw Zenoh round trip measured in the same run, and what a 1 kHz strea
 - raw LSL round trip: this process pushes a stamp on an outlet; an echo process (its own inlet
   and outlet) sends it straight back; this process's inlet reads it (`--n` pings, 10 ms apart).
 - raw Zenoh round trip: two sessions of this process through the deployment's router, ping/pong.
-- the deployment: router, kinematics, intent (lsl plugin, default settings: bins of 10 ms) and the
+- the deployment: router, kinematics, intent (lsl plugin, default settings: means sent at <= 50 Hz) and the
   policy service (the embedded policy answers kinematics' spec; no sim: this process publishes
   the robot state at 15 Hz). An outlet process streams a velocity that turns 60 deg/s at `--rate`
   Hz with a `counter` channel. Latency of a DirectionIntent = its arrival here - the source stamp
