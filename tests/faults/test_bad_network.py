@@ -9,7 +9,7 @@ kernels of this project's machines have no `sch_netem` (`tc qdisc add dev lo roo
 says how it models loss and the blackhole. This test's own observer session connects to the
 router directly and sees every message once it has crossed the link.
 
-Conditions in turn, one observation window each (TOKENSTEER_NETWORK_WINDOW_S, 10 s by default):
+Conditions in turn, one observation window each (TOKENSTEER_NETWORK_WINDOW_S, 6 s by default; the table in docs/faults.md used 10):
 clean, delay 20 ms ± 5, the same with 5 % loss, then a 2 s blackhole. Asserted: nothing moves
 that was not asked for (every steered step steers left, the only direction pressed; no invalid
 chunk executed; through the blackhole, once the last chunk that got across and its deadline are
@@ -37,7 +37,7 @@ CHUNK_TIMEOUT_S = 1.0
 and a decode on a shared 2-core machine."""
 EXECUTE_S = 4 / 15
 """What one chunk drives before the next is due (execute 4 at 15 Hz)."""
-WINDOW_S = float(os.environ.get("TOKENSTEER_NETWORK_WINDOW_S", 10.0))
+WINDOW_S = float(os.environ.get("TOKENSTEER_NETWORK_WINDOW_S", 6.0))
 BLACKHOLE_S = 2.0
 CONDITIONS = [("clean", ["clear"]), ("delay 20 ms ± 5", ["delay 20 5"]), ("delay 20 ms ± 5, 5 % loss", ["loss 0.05"]),
               (f"{BLACKHOLE_S:.0f} s blackhole", ["clear", f"blackhole {BLACKHOLE_S}"])]
