@@ -46,7 +46,7 @@ import zenoh
 from tokensteer.client import Deployment, PolicySetup, SimSetup
 from tokensteer.launcher import client_settings, state_dir
 from tokensteer.steer import KeyPipe, SteerOptions, steer_settings
-from tokensteer_proto import codec
+from tokensteer_proto import codec, robot
 from tokensteer_proto.keys import Keys
 from tokensteer_proto.messages import DecodeTrace, DirectionIntent, EpisodeEvent, RawIntentSample, RobotState, SteeringTokens
 
@@ -134,7 +134,7 @@ def measure(interrupt: bool, presses: int, rng: random.Random, report, chunk_tim
             sim steps measures the episode's start, not the latency)."""
             started = dep.start_episode("block_bowl", seed, max_steps=100_000)
             end = time.monotonic() + deadline_s
-            while sum(s.episode_id == started.episode_id for s in probe.states) < stepping_s * 15:
+            while sum(s.episode_id == started.episode_id for s in probe.states) < stepping_s * robot.CONTROL_HZ:
                 if time.monotonic() > end:
                     raise TimeoutError(f"episode {started.episode_id} did not step within {deadline_s:.0f} s")
                 time.sleep(0.05)

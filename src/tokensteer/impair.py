@@ -145,8 +145,10 @@ class Relay:
                 return {"error": f"unknown command {line.strip()!r}"}
         except ValueError:
             return {"error": f"bad number in {line.strip()!r}"}
-        return {"ok": True, "conditions": asdict(self.conditions) | {"blackhole_for_s": max(0.0, self.conditions.blackhole_until - now)},
-                "stats": asdict(self.stats)}
+        conditions = asdict(self.conditions)
+        # the loop's clock means nothing outside the relay: the blackhole's time left instead
+        conditions["blackhole_for_s"] = max(0.0, conditions.pop("blackhole_until") - now)
+        return {"ok": True, "conditions": conditions, "stats": asdict(self.stats)}
 
 
 async def _main(listen_port: int, upstream_port: int) -> None:
@@ -157,9 +159,7 @@ async def _main(listen_port: int, upstream_port: int) -> None:
     reader = asyncio.StreamReader()
     await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
     while line := await reader.readline():  # stdin closed: the relay ends
-        reply = relay.command(line.decode(), loop.time())
-        reply.get("conditions", {}).pop("blackhole_until", None)
-        print(json.dumps(reply), flush=True)
+        print(json.dumps(relay.command(line.decode(), loop.time())), flush=True)
     server.close()
 
 

@@ -9,6 +9,7 @@ user has it.
 
 from __future__ import annotations
 
+import bisect
 import json
 import os
 import signal
@@ -19,6 +20,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -133,8 +135,9 @@ class Deployment:
         self.events = Recorder(self.session, self.keys.sim_events, EpisodeEvent)
         self.traces = Recorder(self.session, self.keys.policy_trace, DecodeTrace)
         self.tokens = Recorder(self.session, self.keys.steering_tokens, SteeringTokens)
+        self.intents = Recorder(self.session, self.keys.intent_direction, DirectionIntent)
         self.health = Recorder(self.session, self.keys.health(), ServiceHealth)
-        self._recorders = [self.states, self.events, self.traces, self.tokens, self.health]
+        self._recorders = [self.states, self.events, self.traces, self.tokens, self.intents, self.health]
 
     def _report(self, line: str) -> None:
         self.lines.append(f"{time.time():.3f} {line}")
@@ -294,12 +297,19 @@ def key_to_action_ms(intents: list[DirectionIntent], states: list[RobotState]) -
     next press) for every press."""
     marks = presses(intents)
     ordered = sorted(states, key=lambda s: s.stamp)
+    stamps = [s.stamp for s in ordered]
     out: list[tuple[float, float | None]] = []
     for m, nxt in zip(marks, [*marks[1:], None]):
         until = nxt.stamp if nxt is not None else float("inf")
-        act = next((s.stamp for s in ordered if m.stamp <= s.stamp < until and s.steered and s.direction == m.direction), None)
+        after = ordered[bisect.bisect_left(stamps, m.stamp):bisect.bisect_left(stamps, until)]  # the steps before the next press
+        act = next((s.stamp for s in after if s.steered and s.direction == m.direction), None)
         out.append((m.stamp, None if act is None else (act - m.stamp) * 1e3))
     return out
+
+
+def p50_p95(values: np.ndarray) -> list[float] | None:
+    """[p50, p95] rounded to 0.1, None for no values: how the suite's rows report a latency."""
+    return [round(float(np.percentile(values, q)), 1) for q in (50, 95)] if values.size else None
 
 
 class Measurements:

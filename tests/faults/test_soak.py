@@ -22,9 +22,7 @@ import pytest
 
 from tokensteer_proto.settings import startup_timeout_s
 
-from tokensteer_proto.messages import DirectionIntent
-
-from .conftest import PERIOD, PERSON_SCRIPT, Deployment, Measurements, Recorder, _deployment, key_to_action_ms
+from .conftest import PERIOD, PERSON_SCRIPT, Deployment, Measurements, _deployment, key_to_action_ms, p50_p95
 from .test_hostile_input import _rss_kib
 
 pytestmark = pytest.mark.e2e  # starts processes over a real Zenoh router (the quick tier skips it)
@@ -59,7 +57,6 @@ def test_soak_full_loop(request, measured: Measurements, seconds: int, kill_rout
     router half-way (SIGKILL from outside): the launcher restarts it on the same port, every session
     reconnects, and the loop must run and steer again. Key -> first steered action is reported per window."""
     d: Deployment = request.getfixturevalue("person_deployment" if kill_router else "deployment")
-    intents = Recorder(d.session, d.keys.intent_direction, DirectionIntent)
     pids = {s: d.pid(s) for s in SERVICES}
     t0 = time.time()
     before = {s: d.counters(s, t0) for s in SERVICES}
@@ -87,7 +84,6 @@ def test_soak_full_loop(request, measured: Measurements, seconds: int, kill_rout
             episodes.append(d.command(action="start", task="block_bowl", seed=31 + len(episodes), max_steps=100_000).episode_id)
     d.command(action="stop")
     t1 = time.time()
-    intents.close()
     after = {s: d.counters(s, t1) for s in SERVICES}  # each service's first heartbeat after the soak
     for s in SERVICES:
         assert d.running(s) and d.pid(s) == pids[s], f"{s} exited during the soak"
@@ -126,11 +122,7 @@ def test_soak_full_loop(request, measured: Measurements, seconds: int, kill_rout
                  counters={s: _delta(after[s], before[s]) for s in SERVICES},
                  router_restart=recovery,
                  windows=_windows(t0, window, states, d.traces.since(t0), sim_at, samples,
-                                  key_to_action_ms([m for m in intents.since(t0) if m.stamp <= t1], states)))
-
-
-def _percentiles(values: np.ndarray) -> list[float] | None:
-    return [round(float(np.percentile(values, q)), 1) for q in (50, 95)] if values.size else None
+                                  key_to_action_ms([m for m in d.intents.since(t0) if m.stamp <= t1], states)))
 
 
 def _windows(t0: float, window: float, states: list, traces: list, sim_at: list[dict[str, int]],
@@ -150,8 +142,8 @@ def _windows(t0: float, window: float, states: list, traces: list, sim_at: list[
         rss = [r for t, r in samples if t <= b - t0]
         out.append({"minutes": f"{i * window / 60:.1f}-{(i + 1) * window / 60:.1f}", "steps": int(stamps.size),
                     "presses": len(pressed), "presses_never_acted": len(pressed) - int(acted.size),
-                    "key_to_action_ms_p50_p95": _percentiles(acted),
-                    "period_ms_p50_p95": _percentiles(gaps), "decode_ms_p50_p95": _percentiles(decode),
+                    "key_to_action_ms_p50_p95": p50_p95(acted),
+                    "period_ms_p50_p95": p50_p95(gaps), "decode_ms_p50_p95": p50_p95(decode),
                     "holds": sim.get("holds", 0), "late_chunks": sim.get("stale_chunks", 0),
                     "rss_mib": {s: round(v / 1024) for s, v in rss[-1].items()} if rss else None})
     return out
