@@ -74,8 +74,10 @@ class Rig:
             raise AssertionError(reply.err.payload.to_string())
         raise AssertionError("no reply from the sim")
 
-    def wait_event(self, episode_id: str, kind: str, timeout: float = LAG_S) -> EpisodeEvent:
-        return wait_until(lambda: next((e for e in list(self.events) if e.episode_id == episode_id and e.kind == kind), None),
+    def wait_event(self, episode_id: str, kind: str, timeout: float = LAG_S, noticed_after: float = 0.0) -> EpisodeEvent:
+        """The first `kind` event of the episode (a hold: the first one the sim noticed after `noticed_after`)."""
+        return wait_until(lambda: next((e for e in list(self.events) if e.episode_id == episode_id and e.kind == kind
+                                        and e.detail.get("noticed_wall", noticed_after) >= noticed_after), None),
                           timeout, lambda: f"no {kind} for {episode_id}: {[(e.episode_id, e.kind) for e in self.events]}")
 
     def wait_moving(self, episode_id: str, timeout: float = LAG_S) -> None:
@@ -142,7 +144,9 @@ def _check_hold(rig: Rig, freeze) -> None:
         rig.wait_moving(started.episode_id)
         freeze(policy)
         stopped_at = time.time()
-        hold = rig.wait_event(started.episode_id, "hold", timeout=LAG_S)
+        # the hold the freeze caused: on a loaded box a slow reply may have made the sim hold (and then
+        # move again, rightly) before it, and that hold's deadline says nothing about the fault
+        hold = rig.wait_event(started.episode_id, "hold", timeout=LAG_S, noticed_after=stopped_at)
         deadline = hold.detail["deadline_wall"]
         ours = lambda: [s for s in list(rig.states) if s.episode_id == started.episode_id]  # noqa: E731
         wait_until(lambda: len([s for s in ours() if s.stamp >= deadline]) >= 12,  # the loop keeps running, holding
