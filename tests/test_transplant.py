@@ -59,3 +59,25 @@ def test_another_width_is_refused_and_nothing_is_loaded(tokenizers):
     with pytest.raises(TransplantError, match="cannot become"):
         transplant(dst, src.state_dict(), report=lambda _: None)
     assert all(torch.equal(before[k], v) for k, v in dst.state_dict().items())
+
+
+def test_a_deeper_network_grows_identity_layers_and_computes_what_the_source_did(tokenizers):
+    from tokensteer_policy.lerobot_backend import Pi0FastModel
+    from tokensteer_policy.testing import make_obs
+
+    src = _policy(tokenizers, 0, image_size=64, patch_size=16, depth=2, vision_depth=1)
+    dst = _policy(tokenizers, 1, image_size=64, patch_size=16, depth=4, vision_depth=2)
+    grown = transplant(dst, src.state_dict(), report=lambda _: None)
+    layers = {k.split(".layers.")[0].rsplit(".", 1)[-1] + k.split(".layers.")[1].split(".")[0] for k in grown}
+    assert layers == {"language_model2", "language_model3", "encoder1"}
+    have = dst.state_dict()
+    assert all(not have[k].any() for k in grown if any(p in k for p in ("o_proj", "down_proj", "out_proj", "fc2")))
+    q = next(k for k in grown if k.endswith("language_model.layers.3.self_attn.q_proj.weight"))
+    assert have[q].any()  # a copy of the last layer, not zeros: its gradients flow once its output moves
+
+    obs = make_obs(3, side=64)
+    stats = dict(state_q01=-torch.ones(8).numpy(), state_q99=torch.ones(8).numpy())
+    with torch.no_grad():
+        _, before = Pi0FastModel(src.eval(), **stats).prefill(obs)
+        _, after = Pi0FastModel(dst.eval(), **stats).prefill(obs)
+    torch.testing.assert_close(after, before, rtol=1e-5, atol=1e-5)

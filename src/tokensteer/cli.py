@@ -321,7 +321,8 @@ def train(
     patience: Annotated[int, typer.Option(help="Early stopping: validations without improvement.")] = 10,
     fast_vocab: Annotated[int, typer.Option(help="FAST BPE vocabulary size.")] = 512,
     width: Annotated[int, typer.Option(help="Gemma width.")] = 128,
-    depth: Annotated[int, typer.Option(help="Gemma layers.")] = 4,
+    depth: Annotated[int, typer.Option(help="Gemma layers (more than --init-from's: grown as identity layers).")] = 4,
+    vision_depth: Annotated[int, typer.Option(help="SigLIP layers (more than --init-from's: grown as identity layers).")] = 2,
     mlp_dim: Annotated[int, typer.Option(help="Gemma MLP width.")] = 256,
     patch_size: Annotated[int, typer.Option(help="SigLIP patch size in pixels.")] = 16,
     shift: Annotated[int, typer.Option(help="Random image shift augmentation (pixels).")] = 3,
@@ -334,8 +335,8 @@ def train(
     from .training.train import TrainConfig, train as run_train
 
     cfg = TrainConfig(data=data, out=out, seed=seed, tasks=tuple(t.strip() for t in tasks.split(",")) if tasks else None, steps=steps, batch_size=batch_size, lr=lr, eval_every=eval_every,
-                      patience=patience, fast_vocab=fast_vocab, width=width, depth=depth, mlp_dim=mlp_dim,
-                      patch_size=patch_size, shift=shift, threads=threads,
+                      patience=patience, fast_vocab=fast_vocab, width=width, depth=depth, vision_depth=vision_depth,
+                      mlp_dim=mlp_dim, patch_size=patch_size, shift=shift, threads=threads,
                       time_budget_s=None if minutes is None else minutes * 60, init_from=init_from, warmup=warmup)
     typer.echo(json.dumps(run_train(cfg, report=typer.echo), indent=2))
 

@@ -76,8 +76,9 @@ class TrainConfig:
     init_from: Path | None = None
     """Warm start: a trained policy directory (`PolicyDir`) whose
     weights, tokenizers and statistics are reused (new data is tokenised with the same FAST vocabulary).
-    Its images may have another size and `patch_size` another value: the patch kernel and position
-    embedding are resampled (`transplant.py`); every other shape must match."""
+    Its images may have another size and `patch_size` another value (the patch kernel and position
+    embedding are resampled) and this run may be deeper (`depth`, `vision_depth`: the new layers
+    start as identity layers), see `transplant.py`; every other shape must match."""
     time_budget_s: float | None = None
     """Stop (saving everything) after this much wall time in this invocation."""
 
@@ -297,7 +298,7 @@ def _write_config(cfg: TrainConfig, out: Path, resume: bool) -> None:
     """Record the run's config; a resume must keep what shapes the data, model and split."""
     if resume:
         saved = json.loads((out / "config.json").read_text())
-        for key in ("data", "tasks", "seed", "fast_vocab", "width", "depth", "patch_size", "vocab_size"):
+        for key in ("data", "tasks", "seed", "fast_vocab", "width", "depth", "vision_depth", "patch_size", "vocab_size"):
             if str(saved.get(key)) != str(getattr(cfg, key)):
                 raise ValueError(f"{out} was started with {key}={saved.get(key)}, not {getattr(cfg, key)}")
     else:
@@ -334,7 +335,7 @@ def _load_policy_files(cfg: TrainConfig, out: Path, image_size: int, warm_from: 
         from .transplant import transplant
 
         init_policy = load_policy(PolicyDir(warm_from).checkpoint, run.text_tokenizer, run.fast_tokenizer, device="cpu")
-        transplant(policy, init_policy.state_dict(), report)  # equal shapes copied; a new image geometry resampled
+        transplant(policy, init_policy.state_dict(), report)  # equal shapes copied; new geometry resampled, new layers grown
         report(f"[train] warm start from {warm_from}")
     return policy, arch, fast
 
