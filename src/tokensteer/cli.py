@@ -62,13 +62,16 @@ def up(
     secure: Annotated[bool, typer.Option(help="Secured profile: TLS, a login per service, deny-by-default ACL (docs/security.md).")] = False,
     policy: Annotated[Optional[Path], typer.Option(help="Policy directory to serve (checkpoint/, text_tokenizer/, fast_tokenizer/; e.g. one `tokensteer convert openpi` wrote); default: the embedded policy.")] = None,
     zenohd: Annotated[Optional[Path], typer.Option(help="Run this zenohd binary as the router instead of the Python one (same port rules, restarted the same way; not with --secure).")] = None,
+    sims: Annotated[int, typer.Option(help="Robots: each its own sim, intent and kinematics (robot ids 0..N-1 in the keys), one policy for all, decoding them in batches.")] = 1,
 ) -> None:
     """Start every service as a local process and supervise them until Ctrl-C or `tokensteer down`."""
     from .client import DeploymentSettings, IntentSetup, service_definitions
 
-    settings = DeploymentSettings(intent=IntentSetup(plugins=("keyboard",) if keyboard else None), policy=_policy_setup(policy),
-                                  only=tuple(s.strip() for s in only.split(",") if s.strip()) if only else None)
+    if secure and sims != 1:
+        raise typer.BadParameter("the secured profile grants one robot's keys; run several robots without --secure")
     try:
+        settings = DeploymentSettings(intent=IntentSetup(plugins=("keyboard",) if keyboard else None), policy=_policy_setup(policy),
+                                      only=tuple(s.strip() for s in only.split(",") if s.strip()) if only else None, robots=sims)
         definitions = service_definitions(settings)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
@@ -458,6 +461,7 @@ def experiment(
     sample_first: Annotated[Optional[int], typer.Option(help="Policy samples each chunk's first N action tokens (greedy after), for multi-modal autonomous runs.")] = None,
     sample_chunks: Annotated[Optional[int], typer.Option(help="With --sample-first: only the episode's first N chunks.")] = None,
     fresh: Annotated[bool, typer.Option(help="Discard the records in --out and start over.")] = False,
+    robots: Annotated[int, typer.Option(help="Sims running trials at once against the one policy, which batches their decodes (each trial's record is the one it gets alone).")] = 1,
 ) -> None:
     """Run one of the paper's experiments over the real services (sim time, lockstep) and write DIR/report.md."""
     from .experiments.base import Condition, Params
@@ -492,7 +496,7 @@ def experiment(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     options = DeploymentOptions(policy=policy, execute=execute, real_time=real_time, sampling=sampling,
-                                connect=[connect] if connect else None, namespace=namespace)
+                                connect=[connect] if connect else None, namespace=namespace, robots=robots)
     from .client import DeploymentError
     from .experiments.runner import TrialError
     from .experiments.store import SettingMismatch

@@ -177,6 +177,7 @@ class Launcher:
         self.rejected = 0
         """Malformed requests on `keys.launcher`, answered with an error and otherwise ignored."""
         self.alive: set[str] = set()
+        """Instances with a liveliness token (the launcher names each after its definition: `sim`, `sim-1`)."""
 
     # ----- start ----------------------------------------------------------------------------
     def start(self) -> RunState:
@@ -198,7 +199,7 @@ class Launcher:
         )
         # Liveliness only says a session is connected; the heartbeat says the service loop runs.
         self._health = self._session.declare_subscriber(
-            self.keys.health(), lambda s: self._last_beat.__setitem__(str(s.key_expr).split("/")[-2], time.monotonic())
+            self.keys.health(), lambda s: self._last_beat.__setitem__(str(s.key_expr).split("/")[-1], time.monotonic())
         )
         self._control = self._session.declare_queryable(self.keys.launcher, self._enqueue_request)
         started = time.monotonic()
@@ -317,9 +318,9 @@ class Launcher:
                 key, up = self._alive_events.get_nowait()
             except queue.Empty:
                 return changes
-            service = key.split("/")[-2]
-            (self.alive.add if up else self.alive.discard)(service)
-            changes.append((service, up))
+            instance = key.split("/")[-1]  # the launcher names each process's instance after its definition
+            (self.alive.add if up else self.alive.discard)(instance)
+            changes.append((instance, up))
 
     # ----- restart --------------------------------------------------------------------------
     def restart(self, name: str, grace_s: float = 5.0) -> LauncherEvent:

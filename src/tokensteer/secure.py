@@ -47,7 +47,10 @@ class Grants:
 def grants(keys: Keys) -> dict[str, Grants]:
     """Every user of a deployment and what it may do. Services get exactly the keys they use
     (on sim time, `use_sim_time`: each follower reads `keys.clock` and serves its own
-    `keys.clock_sync`, which the sim asks in lockstep)."""
+    `keys.clock_sync`, which the sim asks in lockstep). The sim, intent and kinematics users are
+    robot `keys.robot`'s: a secured deployment drives one robot."""
+    every = keys.every_robot
+
     def follower(name: str, g: Grants) -> Grants:
         return Grants(g.publish, (*g.subscribe, keys.clock), (*g.serve, keys.clock_sync(name)), g.ask, g.watch_alive)
 
@@ -57,8 +60,10 @@ def grants(keys: Keys) -> dict[str, Grants]:
         # the scripted plugins read the robot's state, the episode events and the simulated user's goal
         "intent": follower("intent", Grants(publish=(keys.intent_direction, keys.intent_raw()),
                                             subscribe=(keys.robot_state, keys.sim_events, keys.user_goal))),
-        "policy": follower("policy", Grants(publish=(keys.policy_spec, keys.policy_trace), serve=(keys.policy_spec, keys.policy_infer),
-                                            subscribe=(keys.policy_control, keys.steering_tokens, keys.steering_release))),
+        # one policy serves every robot: its robot keys are every robot's (`robot/*`)
+        "policy": follower("policy", Grants(publish=(keys.policy_spec, every.policy_trace), serve=(keys.policy_spec, every.policy_infer),
+                                            subscribe=(every.policy_control, every.steering_tokens, every.steering_release, every.clock),
+                                            ask=(every.clock_sync("kinematics"),))),
         # the sim watches the steering (its interrupt), publishes the scene and cameras for viewers,
         # its clock and the simulated user's goal, and asks the followers to catch up in lockstep
         "sim": Grants(publish=(keys.sim_events, keys.robot_state, keys.sim_scene, keys.sim_cameras, keys.clock, keys.user_goal),

@@ -117,10 +117,11 @@ class Inbox(Generic[M]):
         """What `age()` measures with: arrival on the wall's monotonic clock, or the stamp on sim time."""
         self.model = model
         self._depth = FIFO_DEPTH if fifo else 1
-        self._raw: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._raw: collections.deque[tuple[float, bytes, str]] = collections.deque()
         self._raw_bytes = 0
         self._raw_lock = threading.Lock()
-        self._ready: collections.deque[M] = collections.deque(maxlen=self._depth)
+        self._ready: collections.deque[tuple[str, M]] = collections.deque(maxlen=self._depth)
+        """Decoded messages with the key each came on (a wildcard inbox hears several)."""
         self._counters = counters
         self._on_reject = on_reject
         self._wake = wake
@@ -130,7 +131,7 @@ class Inbox(Generic[M]):
         self._handed: M | None = None
         """The message `latest()` last returned (read, so not superseded unread)."""
 
-    def push(self, payload: bytes) -> None:
+    def push(self, payload: bytes, key: str | None = None) -> None:
         """Zenoh callback side: enqueue only, within FIFO_DEPTH payloads and FIFO_BYTES bytes. An
         oversized payload is rejected here, unqueued; a full FIFO drops its oldest (`dropped`); a
         latest-wins inbox replaces an unread payload (`superseded`)."""
@@ -141,11 +142,11 @@ class Inbox(Generic[M]):
             while self._raw and (len(self._raw) >= self._depth or self._raw_bytes + len(payload) > FIFO_BYTES):
                 self._raw_bytes -= len(self._raw.popleft()[1])
                 self._counters.add("dropped" if self._depth > 1 else "superseded")
-            self._raw.append((self._clock.monotonic(), payload))
+            self._raw.append((self._clock.monotonic(), payload, self.key if key is None else key))
             self._raw_bytes += len(payload)
         self._wake.set()
 
-    def _pop(self) -> tuple[float, bytes] | None:
+    def _pop(self) -> tuple[float, bytes, str] | None:
         with self._raw_lock:
             if not self._raw:
                 return None
@@ -157,23 +158,27 @@ class Inbox(Generic[M]):
         """Decode what has arrived; malformed payloads are rejected (counted, logged) and skipped."""
         with self._lock:
             while (item := self._pop()) is not None:
-                received, payload = item
+                received, payload, key = item
                 try:
                     msg = codec.decode(payload, self.model)
                 except DecodeError as exc:
-                    self._on_reject(self.key, exc)
+                    self._on_reject(key, exc)
                     continue
                 except Exception as exc:  # a decoder bug must not end the service loop: still a rejection
-                    self._on_reject(self.key, DecodeError(f"decoder failed: {type(exc).__name__}: {exc}"))
+                    self._on_reject(key, DecodeError(f"decoder failed: {type(exc).__name__}: {exc}"))
                     continue
                 self._counters.add("in")
                 self._latest, self._latest_at = msg, received
-                if self._depth == 1 and self._ready and self._ready[0] is not self._handed:
+                if self._depth == 1 and self._ready and self._ready[0][1] is not self._handed:
                     self._counters.add("superseded")  # decoded, then replaced before anyone read it
-                self._ready.append(msg)
+                self._ready.append((key, msg))
 
     def drain(self) -> list[M]:
         """The valid messages received since the last drain, oldest first."""
+        return [msg for _, msg in self.drain_keyed()]
+
+    def drain_keyed(self) -> list[tuple[str, M]]:
+        """`drain()` with the key each message came on."""
         self.decode_pending()
         with self._lock:
             out = list(self._ready)
@@ -228,6 +233,7 @@ class Service:
         self._servers: dict[str, tuple[type[Message] | None, Callable[..., Message]]] = {}
         self._max_wait: dict[str, float] = {}
         self._deferred: set[str] = set()
+        self._keyed: set[str] = set()
         self._wake_at = float("inf")
         self._declared: list[Any] = []
         self._watchers: dict[str, zenoh.Publisher] = {}
@@ -263,19 +269,24 @@ class Service:
         """Receive `model` messages on `key`; `handler` (if any) runs on the service thread."""
         inbox: Inbox[M] = Inbox(key, model, fifo, self.counters, self._reject, self._wake, self.clock)
         self._inboxes.append((inbox, handler))
-        self._declared.append(self._session().declare_subscriber(key, on_receive_thread(lambda s: inbox.push(s.payload.to_bytes()))))
+        self._declared.append(self._session().declare_subscriber(
+            key, on_receive_thread(lambda s: inbox.push(s.payload.to_bytes(), str(s.key_expr)))))
         return inbox
 
     def serve(self, key: str, request_model: type[Message] | None, handler: Callable[..., Message | None], *,
-              max_wait_s: float | None = None, deferred: bool = False) -> None:
+              max_wait_s: float | None = None, deferred: bool = False, keyed: bool = False) -> None:
         """Answer queries on `key`: `handler(request)` (or `handler()` when request_model is None).
 
         `max_wait_s`: a query that waited longer than this for its turn (the service was busy) is
         answered `StaleError` at once instead of being handled — its asker has moved on, and
         handling it would only delay the queries behind it. `deferred`: `handler(request, pending)`
         returns nothing and the service answers later through `pending` (a `Pending`), e.g. once
-        the batch the request joined has been decoded; a handler that raises is answered at once."""
+        the batch the request joined has been decoded; a handler that raises is answered at once.
+        `keyed`: the handler also gets `key=` the query's own key (a wildcard `key` serves several,
+        e.g. every robot's)."""
         self._servers[key] = (request_model, handler)
+        if keyed:
+            self._keyed.add(key)
         if max_wait_s is not None:
             self._max_wait[key] = max_wait_s
         if deferred:
@@ -327,14 +338,14 @@ class Service:
     def count(self, name: str, n: int = 1) -> None:
         self.counters.add(name, n)
 
-    def sync_upstream(self, request: SimTime) -> None:
-        """Lockstep: ask each `clock_upstream` service to catch up with `request.time`, then run the
-        handlers of what has arrived. Its answer comes the way its messages do (same sender, same
+    def sync_upstream(self, request: SimTime, keys: Keys | None = None) -> None:
+        """Lockstep: ask each `clock_upstream` service (of `keys`' robot, default this service's) to
+        catch up with `request.time`, then run the handlers of what has arrived. Its answer comes the way its messages do (same sender, same
         router, same receiver: in order), so everything it published for that time is in when this
         returns. An upstream that is not running is skipped at once (nobody serves its key)."""
         for name in self.clock_upstream:
             try:
-                self.query(self.keys.clock_sync(name), request, SimTime, timeout_s=self.settings.sync_timeout_s + 1.0)
+                self.query((keys or self.keys).clock_sync(name), request, SimTime, timeout_s=self.settings.sync_timeout_s + 1.0)
             except (QueryError, DecodeError):
                 self.counters.add("clock_sync_upstream_missed")
         self.process_pending()
@@ -533,6 +544,7 @@ class Service:
             if served is None:
                 raise QueryError(f"nothing serves {key}")
             request_model, handler = self._servers[served]
+            kw = {"key": key} if served in self._keyed else {}
             waited = time.monotonic() - arrived
             if waited > self._max_wait.get(served, float("inf")):
                 self.counters.add("stale_queries")
@@ -540,7 +552,7 @@ class Service:
             if request_model is None:
                 if query.payload is not None and len(query.payload.to_bytes()) > 0:
                     raise DecodeError(f"query on {key} takes no payload")
-                reply = handler()
+                reply = handler(**kw)
             else:
                 if query.payload is None:
                     raise DecodeError(f"query on {key} needs a {request_model.TYPE} payload")
@@ -549,11 +561,11 @@ class Service:
                 if served in self._deferred:
                     pending = Pending(self, query, arrived)
                     try:
-                        handler(request, pending)
+                        handler(request, pending, **kw)
                     except Exception as exc:
                         pending.fail(exc)
                     return  # `pending` ends the query
-                reply = handler(request)
+                reply = handler(request, **kw)
         except Exception as exc:
             self._finish(query, exc)
             return

@@ -16,7 +16,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from .keys import DEFAULT_NAMESPACE, Keys
+from .keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys, check_chunk
 
 
 class ZenohSettings(BaseModel):
@@ -113,6 +113,10 @@ class ServiceSettings(BaseSettings):
     """Deployment namespace: services only hear others in the same one."""
     instance: str = Field(default_factory=_default_instance)
     """This process's id, unique within the namespace."""
+    robot: str = DEFAULT_ROBOT
+    """The robot this service works for (its sim, intent and kinematics: one set per robot). The
+    policy serves every robot of the namespace whatever this says; on sim time it follows this
+    robot's clock for its own timers."""
     heartbeat_s: float = Field(default=1.0, gt=0.0, le=60.0)
     """Period of the health heartbeat; a service silent for 3 periods is reported unhealthy."""
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
@@ -125,12 +129,12 @@ class ServiceSettings(BaseSettings):
     from an unhurried one: generous, because a loaded machine can starve a plugin thread for seconds."""
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
 
-    @field_validator("namespace", "instance")
+    @field_validator("namespace", "instance", "robot")
     @classmethod
     def _one_chunk(cls, value: str) -> str:
-        Keys(value)  # same rule as a key chunk
+        check_chunk("value", value)  # same rule as a key chunk
         return value
 
     @property
     def keys(self) -> Keys:
-        return Keys(self.namespace)
+        return Keys(self.namespace, self.robot)

@@ -57,107 +57,19 @@ def episode_command(session: zenoh.Session, keys: Keys, command: EpisodeCommand,
     raise DeploymentError(f"the sim did not answer {command.action} within {timeout_s:.0f} s")
 
 
-class Deployment:
-    """A deployment this process talks to. `start()` (or `with`) starts the router and services
-    from `settings` — unless `settings.connect` names a running one to join — and waits until
-    every service is ready; `stop()` stops only what it started."""
+class RobotRequests:
+    """The requests about one robot: its steering control, its episodes, its streams (over `keys`,
+    the robot's, and `session`)."""
 
-    def __init__(self, settings: DeploymentSettings = DeploymentSettings(), *, report: Callable[[str], None] = print,
-                 sender: str = "client") -> None:
-        self.settings = settings
-        self.report = report
-        self.sender = sender
-        namespace = settings.namespace or f"{settings.prefix}-{uuid.uuid4().hex[:8]}"
-        self.keys = Keys(namespace)
-        self.launcher: Launcher | None = None
-        """The launcher of the processes started here (None when joined): restarts, logs."""
-        self.state: RunState | None = None
-        """What `tokensteer status` needs to find a deployment started here."""
-        self._session: zenoh.Session | None = None
-        self._seq = 0
-        _, self.model = policy_model(settings.policy)
-        """Which model the policy serves, in words (when started here)."""
-
-    # ----- lifetime ---------------------------------------------------------------------------
-    def start(self) -> "Deployment":
-        """Start (or join) and wait until ready. Raises LaunchError or DeploymentError, and then
-        nothing it started is left running."""
-        s = self.settings
-        try:
-            if s.joined:
-                endpoints, zenoh_settings = list(s.connect or ()), ZenohSettings(mode="client", connect=list(s.connect or ()))
-            else:
-                self.launcher = Launcher(service_definitions(s), namespace=self.keys.namespace,
-                                         startup_timeout_s=s.startup_deadline_s, report=self.report,
-                                         sim_time=s.sim_time, state_file=s.state_file)
-                self.state = self.launcher.start()
-                endpoints = self.launcher.router_endpoints
-                zenoh_settings = client_settings(endpoints)
-            self._session = zenoh.open(zenoh_settings.to_config())
-            self.router_endpoints = endpoints
-            self.wait_ready(tuple(n for n in SERVICES if s.only is None or n in s.only))
-        except BaseException:
-            self.stop()
-            raise
-        return self
-
-    def stop(self) -> dict[str, int | None]:
-        """Close the session; stop what was started here. Returns the exit codes (none when joined)."""
-        if self._session is not None:
-            self._session.close()
-            self._session = None
-        codes: dict[str, int | None] = {}
-        if self.launcher is not None:
-            codes = self.launcher.stop()
-        return codes
-
-    def __enter__(self) -> "Deployment":
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+    keys: Keys
+    sender: str
 
     @property
     def session(self) -> zenoh.Session:
-        """This client's Zenoh session (open between start and stop)."""
-        if self._session is None:
-            raise DeploymentError("the deployment is not started")
-        return self._session
+        raise NotImplementedError
 
     def _next(self) -> int:
-        self._seq += 1
-        return self._seq
-
-    # ----- requests ---------------------------------------------------------------------------
-    def wait_ready(self, services: Iterable[str] = SERVICES, timeout_s: float = READY_TIMEOUT_S) -> None:
-        """Until every one of `services` says `ok` in its heartbeat (kinematics: it has the
-        policy's spec), so the first episode runs like the others. Raises DeploymentError naming
-        those that are not."""
-        wanted = tuple(services)
-        states: dict[str, str] = {}
-
-        def note(sample: zenoh.Sample) -> None:
-            try:
-                health = codec.decode(sample.payload.to_bytes(), ServiceHealth)
-            except DecodeError:
-                return
-            states[health.service] = health.state
-
-        sub = self.session.declare_subscriber(self.keys.health(), note)
-        try:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                if all(states.get(n) == "ok" for n in wanted):
-                    return
-                time.sleep(0.1)
-        finally:
-            sub.undeclare()
-        raise DeploymentError(f"services not ready after {timeout_s:.0f} s: "
-                              + ", ".join(f"{n}={states.get(n, 'silent')}" for n in wanted if states.get(n) != "ok"))
-
-    def policy_spec(self, timeout_s: float = SPEC_TIMEOUT_S) -> PolicySpec:
-        """The policy's spec (horizon, normalisation, tokenizer, execute steps, image size)."""
-        return fetch_spec(self.session, self.keys, timeout_s)
+        raise NotImplementedError
 
     def set_control(self, enabled: bool = True, window_start: int = 0, window_width: int = 2, **fields: Any) -> SteeringControl:
         """Publish the policy's steering control (on/off, window [b, b+w), rule); returns it."""
@@ -192,3 +104,135 @@ class Deployment:
         `episode_deadline_s(max_steps)`."""
         return watch(stream, started, episode_deadline_s(max_steps) if deadline_s is None else deadline_s,
                      until_recorded=until_recorded, on_event=on_event)
+
+
+class Deployment(RobotRequests):
+    """A deployment this process talks to. `start()` (or `with`) starts the router and services
+    from `settings` — unless `settings.connect` names a running one to join — and waits until
+    every service is ready; `stop()` stops only what it started. Its robot requests
+    (`RobotRequests`) are robot 0's; `robot(i)` is robot i's."""
+
+    def __init__(self, settings: DeploymentSettings = DeploymentSettings(), *, report: Callable[[str], None] = print,
+                 sender: str = "client") -> None:
+        self.settings = settings
+        self.report = report
+        self.sender = sender
+        namespace = settings.namespace or f"{settings.prefix}-{uuid.uuid4().hex[:8]}"
+        self.keys = Keys(namespace)
+        self.launcher: Launcher | None = None
+        """The launcher of the processes started here (None when joined): restarts, logs."""
+        self.state: RunState | None = None
+        """What `tokensteer status` needs to find a deployment started here."""
+        self._session: zenoh.Session | None = None
+        self._seq = 0
+        _, self.model = policy_model(settings.policy)
+        """Which model the policy serves, in words (when started here)."""
+
+    # ----- lifetime ---------------------------------------------------------------------------
+    def start(self) -> "Deployment":
+        """Start (or join) and wait until ready. Raises LaunchError or DeploymentError, and then
+        nothing it started is left running."""
+        s = self.settings
+        try:
+            if s.joined:
+                endpoints, zenoh_settings = list(s.connect or ()), ZenohSettings(mode="client", connect=list(s.connect or ()))
+            else:
+                self.launcher = Launcher(service_definitions(s), namespace=self.keys.namespace,
+                                         startup_timeout_s=s.startup_deadline_s, report=self.report,
+                                         sim_time=s.sim_time, state_file=s.state_file)
+                self.state = self.launcher.start()
+                endpoints = self.launcher.router_endpoints
+                zenoh_settings = client_settings(endpoints)
+            self._session = zenoh.open(zenoh_settings.to_config())
+            self.router_endpoints = endpoints
+            self.wait_ready(s.instances)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self) -> dict[str, int | None]:
+        """Close the session; stop what was started here. Returns the exit codes (none when joined)."""
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        codes: dict[str, int | None] = {}
+        if self.launcher is not None:
+            codes = self.launcher.stop()
+        return codes
+
+    def __enter__(self) -> "Deployment":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def session(self) -> zenoh.Session:
+        """This client's Zenoh session (open between start and stop)."""
+        if self._session is None:
+            raise DeploymentError("the deployment is not started")
+        return self._session
+
+    def _next(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def robot(self, robot: int | str = 0) -> Robot:
+        """Robot `robot`'s requests (its keys), on this deployment's session."""
+        return Robot(self, str(robot))
+
+    @property
+    def robots(self) -> list[Robot]:
+        """Every robot this deployment was started (or joined) with."""
+        return [self.robot(i) for i in range(self.settings.robots)]
+
+    # ----- requests ---------------------------------------------------------------------------
+    def wait_ready(self, services: Iterable[str] = SERVICES, timeout_s: float = READY_TIMEOUT_S) -> None:
+        """Until every one of `services` (instances: `sim`, `sim-1`, ... as the launcher names them)
+        says `ok` in its heartbeat (kinematics: it has the policy's spec), so the first episode runs
+        like the others. Raises DeploymentError naming those that are not."""
+        wanted = tuple(services)
+        states: dict[str, str] = {}
+
+        def note(sample: zenoh.Sample) -> None:
+            try:
+                health = codec.decode(sample.payload.to_bytes(), ServiceHealth)
+            except DecodeError:
+                return
+            states[health.instance] = health.state
+
+        sub = self.session.declare_subscriber(self.keys.health(), note)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                if all(states.get(n) == "ok" for n in wanted):
+                    return
+                time.sleep(0.1)
+        finally:
+            sub.undeclare()
+        raise DeploymentError(f"services not ready after {timeout_s:.0f} s: "
+                              + ", ".join(f"{n}={states.get(n, 'silent')}" for n in wanted if states.get(n) != "ok"))
+
+    def policy_spec(self, timeout_s: float = SPEC_TIMEOUT_S) -> PolicySpec:
+        """The policy's spec (horizon, normalisation, tokenizer, execute steps, image size)."""
+        return fetch_spec(self.session, self.keys, timeout_s)
+
+class Robot(RobotRequests):
+    """One robot of a deployment (`Deployment.robot(i)`), sharing its session."""
+
+    def __init__(self, deployment: "Deployment", robot: str) -> None:
+        self.deployment = deployment
+        self.keys = deployment.keys.for_robot(robot)
+        self.sender = deployment.sender
+
+    @property
+    def robot(self) -> str:
+        return self.keys.robot
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self.deployment.session
+
+    def _next(self) -> int:
+        return self.deployment._next()

@@ -14,7 +14,7 @@ from typing import Any
 from tokensteer_policy.policy_dir import PolicyDir
 
 from ..definitions import ServiceDefinition, load_definitions
-from .settings import DeploymentSettings, IntentSetup, PolicySetup, SimSetup, ViewSetup
+from .settings import MANY_ROBOTS_BATCH_WINDOW_S, ROBOT_SERVICES, DeploymentSettings, IntentSetup, PolicySetup, SimSetup, ViewSetup, robot_instance
 
 
 def _env(values: dict[str, Any]) -> dict[str, str]:
@@ -59,7 +59,7 @@ def policy_environment(setup: PolicySetup) -> dict[str, str]:
         execute = EMBEDDED_EXECUTE_STEPS  # built by this project like the embedded one: run it as that is run
     s = setup.sampling
     env.update(_env({"window_start": setup.window_start, "window_width": setup.window_width, "execute_steps": execute,
-                     "infer_max_wait_s": setup.infer_max_wait_s}))
+                     "infer_max_wait_s": setup.infer_max_wait_s, "batch_window_s": setup.batch_window_s}))
     if s is not None:
         env.update(_env({"sampling": s.mode, "sample_first": s.first, "sample_chunks": s.chunks, "seed": s.seed}))
     return env
@@ -89,16 +89,35 @@ def view_definition(setup: ViewSetup) -> ServiceDefinition:
         "save_dir": None if setup.save_dir is None else Path(setup.save_dir).resolve()}))
 
 
+def robot_definition(definition: ServiceDefinition, robot: int) -> ServiceDefinition:
+    """Robot `robot`'s own copy of a robot service: its own name, `TOKENSTEER_ROBOT`, and (the sim)
+    its own recording directory."""
+    env = {**definition.environment, "TOKENSTEER_ROBOT": str(robot)}
+    if env.get("TOKENSTEER_RECORD_ROOT"):
+        env["TOKENSTEER_RECORD_ROOT"] = str(Path(env["TOKENSTEER_RECORD_ROOT"]) / f"robot-{robot}")
+    return replace(definition, name=robot_instance(definition.name, robot), environment=env)
+
+
 def service_definitions(settings: DeploymentSettings, compose: Path | None = None) -> list[ServiceDefinition]:
-    """compose.yaml's services (those of `settings.only`), set as `settings` says, plus the view."""
-    overrides = {"intent": intent_environment(settings.intent), "policy": policy_environment(settings.policy),
+    """compose.yaml's services (those of `settings.only`), set as `settings` says, each robot
+    service once per robot (`settings.robots`), plus the view."""
+    policy = settings.policy
+    if settings.robots > 1 and policy.batch_window_s is None:
+        policy = replace(policy, batch_window_s=MANY_ROBOTS_BATCH_WINDOW_S)
+    overrides = {"intent": intent_environment(settings.intent), "policy": policy_environment(policy),
                  "sim": sim_environment(settings.sim), "kinematics": {}}
     known = load_definitions(compose)
     unknown = sorted(set(settings.only or ()) - {d.name for d in known})
     if unknown:
         raise ValueError(f"unknown services {unknown}; known: {[d.name for d in known]}")
-    defs = [replace(d, environment={**d.environment, **overrides.get(d.name, {})}) for d in known
-            if settings.only is None or d.name in settings.only]
+    defs = []
+    for d in known:
+        if settings.only is not None and d.name not in settings.only:
+            continue
+        d = replace(d, environment={**d.environment, **overrides.get(d.name, {})})
+        defs.append(d)
+        if d.name in ROBOT_SERVICES:
+            defs += [robot_definition(d, robot) for robot in range(1, settings.robots)]
     if settings.view is not None:
         defs.append(view_definition(settings.view))
     return defs

@@ -83,6 +83,9 @@ class PolicySetup:
     sampling: Sampling | None = None
     infer_max_wait_s: float | None = None
     """A query that waited longer than this for the decoder is refused (the service's 0.3 s)."""
+    batch_window_s: float | None = None
+    """Decode queries of different episodes together, collecting this long (None: the service's 0,
+    one at a time, for one robot; `MANY_ROBOTS_BATCH_WINDOW_S` when the deployment has several)."""
 
     def __post_init__(self) -> None:
         if self.tiny and self.policy is not None:
@@ -129,6 +132,17 @@ class ViewSetup:
 
 SERVICES = ("kinematics", "intent", "policy", "sim")
 """The deployment's services (compose.yaml's), in start order."""
+MANY_ROBOTS_BATCH_WINDOW_S = 0.005
+"""The policy's collection window when one policy serves several robots (batched decoding pays from
+a few rows; for one robot it only costs, docs/batching.md)."""
+ROBOT_SERVICES = ("kinematics", "intent", "sim")
+"""The services each robot has its own of (one policy serves every robot): robot 0's are named as
+compose names them, robot i's `<name>-<i>`, and run with `TOKENSTEER_ROBOT=i`."""
+
+
+def robot_instance(service: str, robot: int) -> str:
+    """The process (instance) name of a robot's own service: `sim`, `sim-1`, ..."""
+    return service if robot == 0 else f"{service}-{robot}"
 
 
 @dataclass(frozen=True)
@@ -153,10 +167,22 @@ class DeploymentSettings:
     """Where to write the RunState once everything is up (`tokensteer status` and `down` read it)."""
     connect: tuple[str, ...] | None = None
     """Join the router at these endpoints instead of starting anything (needs `namespace`)."""
+    robots: int = 1
+    """Robots driven by one policy service: each its own sim, intent and kinematics
+    (`ROBOT_SERVICES`), addressed as robot "0" .. "<robots - 1>" in the keys."""
 
     def __post_init__(self) -> None:
         if self.connect and not self.namespace:
             raise ValueError("joining a deployment (connect) needs its namespace")
+        if not 1 <= self.robots <= 64:
+            raise ValueError(f"robots must be 1..64, not {self.robots}")
+
+    @property
+    def instances(self) -> tuple[str, ...]:
+        """The processes this deployment runs (of `only`), one per robot for each robot service."""
+        names = [n for n in SERVICES if self.only is None or n in self.only]
+        return tuple(robot_instance(n, r) if n in ROBOT_SERVICES else n for n in names
+                     for r in range(self.robots if n in ROBOT_SERVICES else 1))
 
     @property
     def joined(self) -> bool:

@@ -8,6 +8,7 @@ import datetime
 import json
 import shlex
 import subprocess
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -98,7 +99,7 @@ def run_experiments(name: str, params: Params, options: DeploymentOptions, out: 
     with options.deployment(report) as dep:
         spec = dep.policy_spec()
         policy = policy_identity(options, spec)
-        runner = TrialRunner(dep)
+        runners = [TrialRunner(robot) for robot in dep.robots]
         try:
             for exp, trials in plans:
                 where = out if len(plans) == 1 else out / exp.name
@@ -109,18 +110,21 @@ def run_experiments(name: str, params: Params, options: DeploymentOptions, out: 
                 todo = [t for t in trials if t.key not in done]
                 bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=exp.name, unit="trial",
                            disable=not progress, dynamic_ncols=True)
-                for trial in todo:
-                    rec = _attempt(runner, trial, report)
+
+                def keep(trial: Any, rec: dict[str, Any]) -> None:
                     store.append(rec)
                     done[rec["key"]] = rec
                     bar.set_postfix_str(f"{trial.key}: {rec['end']}", refresh=False)
                     bar.update()
+
+                run_trials(runners, todo, keep, report)
                 bar.close()
                 records = planned(trials, done)
                 sections.append((exp, setting, records, write_report(exp, setting, records, where)))
                 summary["experiments"][exp.name] = {"trials": len(records), "report": str(where / "report.md")}
         finally:
-            runner.close()
+            for runner in runners:
+                runner.close()
     wall = time.perf_counter() - started
     (out / TIMING).write_text(json.dumps({"wall_s": round(wall, 1), "experiment": name,
                                           "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}))
@@ -128,6 +132,42 @@ def run_experiments(name: str, params: Params, options: DeploymentOptions, out: 
         combine(out, sections, wall)
     summary.update({"wall_s": round(wall, 1), "report": str(out / "report.md")})
     return summary
+
+
+def run_trials(runners: list[TrialRunner], trials: list[Any], keep: Callable[[Any, dict[str, Any]], None],
+               report: Callable[[str], None]) -> None:
+    """Each trial once, on whichever robot is free (one thread a robot, trials taken in plan order);
+    `keep(trial, record)` runs for one record at a time. The first trial that fails for good stops
+    the others from taking more and is raised once the running ones end."""
+    pending = list(reversed(trials))
+    lock = threading.Lock()
+    failures: list[BaseException] = []
+
+    def work(runner: TrialRunner) -> None:
+        while True:
+            with lock:
+                if failures or not pending:
+                    return
+                trial = pending.pop()
+            try:
+                rec = _attempt(runner, trial, report)
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller below
+                with lock:
+                    failures.append(exc)
+                return
+            with lock:
+                keep(trial, rec)
+
+    if len(runners) == 1:
+        work(runners[0])
+    else:
+        threads = [threading.Thread(target=work, args=(r,), name=f"robot-{i}") for i, r in enumerate(runners)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    if failures:
+        raise failures[0]
 
 
 def _attempt(runner: TrialRunner, trial: Any, report: Callable[[str], None]) -> dict[str, Any]:

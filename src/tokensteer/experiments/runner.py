@@ -22,6 +22,7 @@ from tokensteer_proto.messages import DecodeTrace, DirectionIntent, EpisodeEvent
 
 from ..client import (Deployment, DeploymentError, DeploymentSettings, IntentSetup, PolicySetup, Sampling, SimSetup,
                       episode_deadline_s)
+from ..client.deployment import RobotRequests
 from ..client.environment import policy_environment
 from .trials import SCRIPT_USER, Trial
 
@@ -49,6 +50,9 @@ class DeploymentOptions:
     connect: list[str] | None = None
     """Join this router instead of starting services (with `namespace`)."""
     namespace: str | None = None
+    robots: int = 1
+    """Robots (sims) running trials at once against the one policy service, which decodes their
+    queries in batches; each trial's record is the one it gets alone (lockstep, row-for-row batches)."""
 
     def policy_dir(self) -> PolicyDir:
         """The policy directory the deployment serves (when started here)."""
@@ -64,7 +68,8 @@ class DeploymentOptions:
                                sampling=self.sampling),
             sim=SimSetup(real_time=self.real_time, record=False, view_hz=0,
                          interrupt_on_steering=False),  # the paper's chunk boundary
-            sim_time=True, prefix="exp", connect=tuple(self.connect) if self.connect else None, namespace=self.namespace)
+            sim_time=True, prefix="exp", connect=tuple(self.connect) if self.connect else None, namespace=self.namespace,
+            robots=self.robots)
 
     def deployment(self, report: Callable[[str], None] = print) -> Deployment:
         """The experiments' deployment (`with` starts or joins it, and stops what it started)."""
@@ -79,9 +84,9 @@ class DeploymentOptions:
 
 
 class TrialRunner:
-    """Runs trials one after another on a deployment."""
+    """Runs trials one after another on one robot of a deployment (a `Deployment`: robot 0)."""
 
-    def __init__(self, deployment: Deployment) -> None:
+    def __init__(self, deployment: RobotRequests) -> None:
         self.deployment = deployment
         self._stream = deployment.stream()
         self._intents = deployment.stream(("intent",))

@@ -1,35 +1,60 @@
 """The policy service: spec queries, inference queries with Token Steering, run-time control, traces.
 
+One policy serves every robot of its namespace: the robot keys below are each robot's own
+(`keys.every_robot`, the robot read from the key), and each robot has its own steering state
+(`RobotSteering`): control, newest tokens, release, and on sim time its own clock.
+
 - `keys.policy_spec` (queryable, bodiless): the PolicySpec; also published at start and whenever
   the engine changes (`swap_engine`).
-- `keys.policy_infer` (queryable): Observation -> ActionChunk. Queries of different episodes are
-  decoded together (`batching.py`, `batch_window_s`; 0: one at a time). The newest SteeringTokens (a newer
-  message supersedes older ones) are injected only if unexpired
-  (now <= expires, on the service's clock: sim time with `use_sim_time`), built for the
+- `keys.policy_infer` (queryable, per robot): Observation -> ActionChunk. Queries of different episodes
+  (of any robots) are decoded together (`batching.py`, `batch_window_s`; 0: one at a time). The
+  robot's newest SteeringTokens (a newer message supersedes older ones) are injected only if unexpired
+  (now <= expires, on the service's clock: on sim time the robot's own), built for the
   current spec_version, for this episode (or for no particular episode), of the spec's shape and
   with ids in the FAST range, and not withdrawn by a later SteeringRelease (`keys.steering_release`);
   otherwise the decode is unsteered. Tokens stamped in the future (beyond `clock_skew_s`) or valid
   for longer than `steering_max_ttl_s` are refused on arrival.
-- `keys.policy_control` (sub): SteeringControl toggles steering and sets b, w and the steering rule.
-- `keys.policy_trace` (pub): a DecodeTrace of every decode, published on the next tick (<= 0.1 s)
-  so that computing its statistics never delays the chunk.
+- `keys.policy_control` (sub, per robot): SteeringControl toggles that robot's steering and sets its
+  b, w and steering rule.
+- `keys.policy_trace` (pub, per robot): a DecodeTrace of every decode, published on the next tick
+  (<= 0.1 s) so that computing its statistics never delays the chunk.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
+from dataclasses import dataclass
 
 import numpy as np
 
 from tokensteer_proto.clock import SimClock
+from tokensteer_proto.keys import DEFAULT_ROBOT
 from tokensteer_proto.messages import (MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SimTime,
-                                      SteeringControl, SteeringRelease, SteeringTokens)
+                                      SteeringControl, SteeringRelease, SteeringRule, SteeringTokens)
 from tokensteer_proto.errors import StaleError
 from tokensteer_proto.runtime import Pending, Service
 
 from .batching import InferBatch
 from .engine import PROMPT_FORMAT, Inference, PolicyEngine
 from .settings import PolicySettings
+
+
+MAX_ROBOTS = 256
+"""Robots one policy keeps steering state for; keys of more are refused (counted), not remembered."""
+
+
+@dataclass
+class RobotSteering:
+    """What the policy holds for one robot: its steering control and its newest tokens."""
+
+    enabled: bool
+    b: int
+    w: int
+    rule: SteeringRule
+    tokens: SteeringTokens | None = None
+    released_at: float = 0.0
+    time: float = 0.0
+    """On sim time: the robot's newest sim time seen (its clock, its observations)."""
 
 
 class PolicyService(Service):
@@ -41,37 +66,35 @@ class PolicyService(Service):
     def __init__(self, settings: PolicySettings, engine: PolicyEngine | None = None) -> None:
         super().__init__(settings)
         self.engine = engine if engine is not None else PolicyEngine.from_settings(settings)
-        self.enabled = settings.steering_enabled
-        self.b = settings.window_start
-        self.w = settings.window_width
-        self.rule = settings.steering_rule
-        self._steering: SteeringTokens | None = None
-        self._released_at = 0.0
-        self._traces: list[tuple[Observation, object, object, str]] = []
+        self._robots: dict[str, RobotSteering] = {}
+        self._traces: list[tuple[str, Observation, object, object, str]] = []
         self._next_engine: PolicyEngine | None = None
         self._episode_chunks: OrderedDict[str, int] = OrderedDict()
         """Chunks decoded so far for each recent episode: the engine samples only an episode's first chunks."""
         self._batches: list[InferBatch] = []
         """The batch decoding now (last) and those of engines swapped out, finishing their rows."""
-        self._inflight: dict[int, tuple[Pending, Observation, SteeringTokens | None, PolicyEngine]] = {}
+        self._inflight: dict[int, tuple[Pending, str, Observation, SteeringTokens | None, PolicyEngine]] = {}
         self._next_key = 0
-        self._control_in = self._steering_in = self._release_in = None  # inboxes, declared in setup()
+        self._control_in = self._steering_in = self._release_in = self._clocks_in = None  # inboxes, declared in setup()
         self._spec = self._make_spec()
 
     # ------------------------------------------------------------------ setup
     def setup(self) -> None:
         self.serve(self.keys.policy_spec, None, self.on_spec)
+        every = self.keys.every_robot
         # a query that waited behind a slow decode is not decoded: the sim has given up on it by then.
         # On sim time nobody gives up (a lockstep sim waits for its answer), so none is stale.
         max_wait = None if self.settings.use_sim_time else self.settings.infer_max_wait_s
         if self.settings.batch_window_s > 0:
-            self.serve(self.keys.policy_infer, Observation, self.on_infer_batched, max_wait_s=max_wait, deferred=True)
+            self.serve(every.policy_infer, Observation, self.on_infer_batched, max_wait_s=max_wait, deferred=True, keyed=True)
         else:
-            self.serve(self.keys.policy_infer, Observation, self.on_infer, max_wait_s=max_wait)
+            self.serve(every.policy_infer, Observation, self.on_infer, max_wait_s=max_wait, keyed=True)
         # polled (no handler) so that an inference always sees what arrived before it
-        self._control_in = self.subscribe(self.keys.policy_control, SteeringControl, fifo=True)
-        self._steering_in = self.subscribe(self.keys.steering_tokens, SteeringTokens, fifo=True)
-        self._release_in = self.subscribe(self.keys.steering_release, SteeringRelease, fifo=True)
+        self._control_in = self.subscribe(every.policy_control, SteeringControl, fifo=True)
+        self._steering_in = self.subscribe(every.steering_tokens, SteeringTokens, fifo=True)
+        self._release_in = self.subscribe(every.steering_release, SteeringRelease, fifo=True)
+        if isinstance(self.clock, SimClock):  # each robot's tokens are judged on that robot's sim time
+            self._clocks_in = self.subscribe(every.clock, SimTime, fifo=True)
         self.publish(self.keys.policy_spec, self._spec)
 
     def tick(self, now: float) -> None:
@@ -90,18 +113,46 @@ class PolicyService(Service):
     def _flush_traces(self) -> None:
         """Publish the traces of past decodes (their statistics are computed here, after the reply)."""
         traces, self._traces = self._traces, []
-        for obs, r, c, version in traces:
-            self.publish(self.keys.policy_trace, self._trace(obs, r, c, version))
+        for robot, obs, r, c, version in traces:
+            self.publish(self.keys.for_robot(robot).policy_trace, self._trace(obs, r, c, version))
 
     def _pump(self) -> None:
         if self._control_in is None or self._steering_in is None or self._release_in is None:
             return
         self._apply_engine()
-        for msg in self._control_in.drain():
-            self.on_control(msg)
+        if self._clocks_in is not None:
+            for robot, msg in self._robot_messages(self._clocks_in):
+                self.robot(robot).time = max(self.robot(robot).time, msg.time)
+        for robot, msg in self._robot_messages(self._control_in):
+            self.on_control(msg, robot)
         # tokens and releases in the order they were made, so a release drops only older tokens
-        for msg in sorted([*self._steering_in.drain(), *self._release_in.drain()], key=lambda m: m.stamp):
-            (self.on_release if isinstance(msg, SteeringRelease) else self.on_steering)(msg)
+        arrived = [*self._robot_messages(self._steering_in), *self._robot_messages(self._release_in)]
+        for robot, msg in sorted(arrived, key=lambda rm: rm[1].stamp):
+            (self.on_release if isinstance(msg, SteeringRelease) else self.on_steering)(msg, robot)
+
+    def _robot_messages(self, inbox) -> list[tuple[str, object]]:
+        """An inbox's new messages with the robot each is for (read from its key); a robot past
+        MAX_ROBOTS is refused and counted."""
+        out = []
+        for key, msg in inbox.drain_keyed():
+            robot = self.keys.robot_in(key)
+            if robot not in self._robots and len(self._robots) >= MAX_ROBOTS:
+                self.count("robots_refused")
+                continue
+            out.append((robot, msg))
+        return out
+
+    def robot(self, robot: str = DEFAULT_ROBOT) -> RobotSteering:
+        """A robot's steering state (made with the settings' control the first time it is heard)."""
+        state = self._robots.get(robot)
+        if state is None:
+            s = self.settings
+            state = self._robots[robot] = RobotSteering(s.steering_enabled, s.window_start, s.window_width, s.steering_rule)
+        return state
+
+    def _now(self, robot: str) -> float:
+        """The time a robot's steering is judged on: the service clock, or on sim time the robot's own."""
+        return self.robot(robot).time if isinstance(self.clock, SimClock) else self.clock.now()
 
     def _make_spec(self) -> PolicySpec:
         e = self.engine
@@ -120,56 +171,62 @@ class PolicyService(Service):
         if engine is None:
             return
         self.engine = engine
-        self._steering = None
+        for state in self._robots.values():
+            state.tokens = None
         self._spec = self._make_spec()
         self.publish(self.keys.policy_spec, self._spec)
         self.log.info("spec changed", extra={"spec_version": engine.spec_version})
 
     @property
     def steering(self) -> SteeringTokens | None:
-        """The steering tokens a decode may use now (the newest accepted), None when none stand."""
-        return self._steering
+        """The default robot's steering tokens a decode may use now (the newest accepted), None when none stand."""
+        return self.robot().tokens
 
     def pending_traces(self) -> list[DecodeTrace]:
         """The traces of decodes not published yet (they go out on the next tick), oldest first."""
-        return [self._trace(*entry) for entry in self._traces]
+        return [self._trace(*entry[1:]) for entry in self._traces]
 
     # --------------------------------------------------------------- handlers
     def on_spec(self) -> PolicySpec:
         return self._spec
 
-    def on_control(self, msg: SteeringControl) -> None:
-        self.enabled, self.b, self.w, self.rule = msg.enabled, msg.window_start, msg.window_width, msg.rule
-        self.log.info("steering control", extra={"enabled": self.enabled, "b": self.b, "w": self.w,
-                                                 "rule": self.rule.text()})
+    def on_control(self, msg: SteeringControl, robot: str = DEFAULT_ROBOT) -> None:
+        state = self.robot(robot)
+        state.enabled, state.b, state.w, state.rule = msg.enabled, msg.window_start, msg.window_width, msg.rule
+        self.log.info("steering control", extra={"robot": robot, "enabled": state.enabled, "b": state.b, "w": state.w,
+                                                 "rule": state.rule.text()})
 
-    def on_steering(self, msg: SteeringTokens) -> None:
-        """Keep the newest tokens; refuse (and count) any from the future or with an overlong life."""
-        if msg.stamp <= self._released_at:
+    def on_steering(self, msg: SteeringTokens, robot: str = DEFAULT_ROBOT) -> None:
+        """Keep the robot's newest tokens; refuse (and count) any from the future or with an overlong life."""
+        state = self.robot(robot)
+        if msg.stamp <= state.released_at:
             self.count("steering_before_release")  # made before a release that already arrived
             return
-        if msg.stamp > self.clock.now() + self.settings.clock_skew_s:  # the stamps are on the service clock
+        if msg.stamp > self._now(robot) + self.settings.clock_skew_s:  # the stamps are on the robot's clock
             self.count("steering_refused_future")
         elif msg.expires - msg.stamp > self.settings.steering_max_ttl_s:
             self.count("steering_refused_ttl")
-        elif self._steering is None or msg.stamp >= self._steering.stamp:
-            self._steering = msg
+        elif state.tokens is None or msg.stamp >= state.tokens.stamp:
+            state.tokens = msg
 
-    def on_release(self, msg: SteeringRelease) -> None:
-        """The intent ended: drop the tokens made before the release."""
-        self._released_at = max(self._released_at, msg.stamp)
-        if self._steering is not None and self._steering.stamp <= msg.stamp:
-            self._steering = None
+    def on_release(self, msg: SteeringRelease, robot: str = DEFAULT_ROBOT) -> None:
+        """The robot's intent ended: drop its tokens made before the release."""
+        state = self.robot(robot)
+        state.released_at = max(state.released_at, msg.stamp)
+        if state.tokens is not None and state.tokens.stamp <= msg.stamp:
+            state.tokens = None
             self.count("steering_released")
 
-    def usable_steering(self, obs: Observation, now: float | None = None) -> tuple[SteeringTokens | None, str]:
-        """The steering tokens to inject for `obs`, or None and why not."""
-        tok = self._steering
-        if not self.enabled:
+    def usable_steering(self, obs: Observation, now: float | None = None,
+                        robot: str = DEFAULT_ROBOT) -> tuple[SteeringTokens | None, str]:
+        """The steering tokens to inject for the robot's `obs`, or None and why not."""
+        state = self.robot(robot)
+        tok = state.tokens
+        if not state.enabled:
             return None, "disabled"
         if tok is None:
             return None, "none"
-        now = self.clock.now() if now is None else now
+        now = self._now(robot) if now is None else now
         if now > tok.expires:
             return None, "expired"
         if tok.spec_version != self.engine.spec_version:
@@ -182,46 +239,54 @@ class PolicyService(Service):
             return None, "bad_ids"
         return tok, "ok"
 
-    def on_infer(self, obs: Observation) -> ActionChunk:
-        """Decode one observation alone, now (`batch_window_s` = 0, and the tests)."""
+    def on_infer(self, obs: Observation, key: str | None = None) -> ActionChunk:
+        """Decode one observation alone, now (`batch_window_s` = 0, and the tests); `key` the
+        query's (whose robot it is; none: the default robot)."""
+        robot = self.keys.robot_in(key) if key is not None else DEFAULT_ROBOT
         try:
-            tok, engine, request = self._request(obs)
+            tok, engine, request = self._request(obs, robot)
             inference = engine.run(request)
         except Exception as exc:  # a decode failure is an invalid chunk, never a crash
             return self._decode_failed(obs, exc)
-        return self._reply(obs, tok, engine, inference)
+        return self._reply(robot, obs, tok, engine, inference)
 
-    def on_infer_batched(self, obs: Observation, pending: Pending) -> None:
+    def on_infer_batched(self, obs: Observation, pending: Pending, key: str | None = None) -> None:
         """Queue the observation's decode in the running batch; `poll` replies when it ends."""
-        key, self._next_key = self._next_key, self._next_key + 1
+        robot = self.keys.robot_in(key) if key is not None else DEFAULT_ROBOT
+        row, self._next_key = self._next_key, self._next_key + 1
         try:
-            tok, engine, request = self._request(obs)
+            tok, engine, request = self._request(obs, robot)
             batch = self._batch_for(engine)
-            old = batch.add(key, request, obs.episode_id, arrived=pending.arrived)
+            old = batch.add(row, request, _episode(robot, obs), arrived=pending.arrived)
         except Exception as exc:  # a request the decoder refuses: an invalid chunk for this episode only
             pending.reply(self._decode_failed(obs, exc))
             return
-        self._inflight[key] = (pending, obs, tok, engine)
+        self._inflight[row] = (pending, robot, obs, tok, engine)
         if old is not None:
             self.count("superseded_queries")
             self._fail(old, StaleError("a newer observation of the episode came before this one was decoded"))
         self.wake()
 
-    def _request(self, obs: Observation):
-        """(steering used, engine, DecodeRequest) for an observation, with the steering and control
-        that arrived before it."""
+    def _request(self, obs: Observation, robot: str = DEFAULT_ROBOT):
+        """(steering used, engine, DecodeRequest) for a robot's observation, with the steering and
+        control that arrived before it."""
         if isinstance(self.clock, SimClock):  # lockstep: the steering made for this instant is in first
-            self.sync_upstream(self.message(SimTime, time=obs.stamp, step=obs.step, episode_id=obs.episode_id))
+            self.sync_upstream(self.message(SimTime, time=obs.stamp, step=obs.step, episode_id=obs.episode_id),
+                               self.keys.for_robot(robot))
         self._pump()
-        tok, why = self.usable_steering(obs)
+        state = self.robot(robot)
+        if isinstance(self.clock, SimClock):  # the observation was taken at the robot's now
+            state.time = max(state.time, obs.stamp)
+        tok, why = self.usable_steering(obs, robot=robot)
         self.count(f"steering_{why}")
         ids = tok.ids.tolist() if tok is not None else []
-        b, w = (self.b, self.w) if tok is not None else (0, 0)
-        n = self._episode_chunks.pop(obs.episode_id, 0)
-        self._episode_chunks[obs.episode_id] = n + 1
+        b, w = (state.b, state.w) if tok is not None else (0, 0)
+        episode = _episode(robot, obs)
+        n = self._episode_chunks.pop(episode, 0)
+        self._episode_chunks[episode] = n + 1
         while len(self._episode_chunks) > 1024:
             self._episode_chunks.popitem(last=False)
-        return tok, self.engine, self.engine.request(obs, ids, b, w, chunk_index=n, rule=self.rule)
+        return tok, self.engine, self.engine.request(obs, ids, b, w, chunk_index=n, rule=state.rule)
 
     def _batch_for(self, engine: PolicyEngine) -> InferBatch:
         if not self._batches or self._batches[-1].model is not engine.model:
@@ -248,12 +313,12 @@ class PolicyService(Service):
                 done = batch.step()
             except Exception as exc:  # a failed pass: every row of the batch gets an invalid chunk
                 for key in batch.clear():
-                    pending, obs, _, _ = self._inflight.pop(key)
+                    pending, _, obs, _, _ = self._inflight.pop(key)
                     pending.reply(self._decode_failed(obs, exc))
                 continue
             for key, result in done:
-                pending, obs, tok, engine = self._inflight.pop(key)
-                pending.reply(self._reply(obs, tok, engine, engine.chunk(result)))
+                pending, robot, obs, tok, engine = self._inflight.pop(key)
+                pending.reply(self._reply(robot, obs, tok, engine, engine.chunk(result)))
             self.count("batch_passes")
             self.count("batch_rows", batch.running + len(done))
             if len(batch):
@@ -270,13 +335,14 @@ class PolicyService(Service):
         return self.message(ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=False,
                             reason=f"decode failed: {type(exc).__name__}: {exc}"[:512], spec_version=self.engine.spec_version)
 
-    def _reply(self, obs: Observation, tok: SteeringTokens | None, engine: PolicyEngine, inf: Inference) -> ActionChunk:
-        """The chunk for an observation's decode (clipped, counted, its trace kept for the next tick)."""
+    def _reply(self, robot: str, obs: Observation, tok: SteeringTokens | None, engine: PolicyEngine,
+               inf: Inference) -> ActionChunk:
+        """The chunk for a robot's observation's decode (clipped, counted, its trace kept for the next tick)."""
         r, c = inf.result, inf.chunk
         self.count("chunks_valid" if c.valid else "chunks_invalid")
         actions = self.clip(c.actions) if c.valid else None
         steered = r.window_width > 0
-        self._traces.append((obs, r, c, engine.spec_version))
+        self._traces.append((robot, obs, r, c, engine.spec_version))
         return self.message(
             ActionChunk, episode_id=obs.episode_id, step=obs.step, valid=c.valid, reason=c.reason,
             actions=actions, steered=steered, window_start=r.window_start,
@@ -303,6 +369,11 @@ class PolicyService(Service):
             window_width=r.window_width, rule=r.rule, valid=c.valid, reason=c.reason, spec_version=version,
             prefill_ms=r.prefill_ms, per_token_ms=r.per_token_ms, total_ms=r.total_ms,
         )
+
+
+def _episode(robot: str, obs: Observation) -> str:
+    """An episode's id in the policy's books: episode ids are the sims' own, unique per robot only."""
+    return f"{robot}/{obs.episode_id}"
 
 
 def main() -> int:
