@@ -92,7 +92,10 @@ class IntentService(Service):
 
     def __init__(self, settings: IntentSettings, entry_points: list[EntryPoint] | None = None) -> None:
         super().__init__(settings)
-        self.tick_hz = settings.poll_hz  # the base class reads this per instance
+        # the base class reads this per instance. On sim time each lockstep clock sync polls the
+        # filter at its instant, so the wall-clock tick only catches what falls between syncs: a
+        # tenth of the rate (eight robots' intent services idled at 0.3 cores at 200 Hz)
+        self.tick_hz = settings.poll_hz if not settings.use_sim_time else settings.poll_hz / 10
         self._eps = entry_points
         self._queue: queue.Queue[tuple[str, object, float]] = queue.Queue(settings.queue_size)
         self._validator = SampleValidator()
