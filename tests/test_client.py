@@ -85,3 +85,19 @@ def test_the_command_line_imports_no_service_package():
             "print(sorted(m for m in ('tokensteer_sim', 'mujoco', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_each_robot_gets_its_own_sim_intent_and_kinematics_and_one_policy_serves_them():
+    from tokensteer.client import DeploymentSettings, SimSetup, service_definitions
+    from tokensteer.client.settings import MANY_ROBOTS_BATCH_WINDOW_S
+
+    defs = {d.name: d for d in service_definitions(DeploymentSettings(robots=3, sim=SimSetup(record_root=Path("/tmp/rec"))))}
+    assert sorted(defs) == sorted(["policy", "sim", "sim-1", "sim-2", "intent", "intent-1", "intent-2",
+                                   "kinematics", "kinematics-1", "kinematics-2"])
+    assert "TOKENSTEER_ROBOT" not in defs["sim"].environment and defs["intent-2"].environment["TOKENSTEER_ROBOT"] == "2"
+    assert defs["sim-1"].environment["TOKENSTEER_RECORD_ROOT"] == "/tmp/rec/robot-1"  # no two sims write one dataset
+    assert defs["policy"].environment["TOKENSTEER_BATCH_WINDOW_S"] == str(MANY_ROBOTS_BATCH_WINDOW_S)
+    assert "TOKENSTEER_BATCH_WINDOW_S" not in {d.name: d for d in service_definitions(DeploymentSettings())}["policy"].environment
+    assert DeploymentSettings(robots=2, only=("policy", "sim")).instances == ("policy", "sim", "sim-1")
+    with pytest.raises(ValueError):
+        DeploymentSettings(robots=0)

@@ -289,3 +289,22 @@ def test_a_query_sees_every_message_its_asker_put_before_it():
                 answer = peer.query(peer.keys.policy_infer, peer.message(DirectionIntent, active=False, source="q"),
                                     DirectionIntent, timeout_s=10.0)
                 assert answer.source == str(n), f"query {n} saw {answer.source} of the {n} messages put before it"
+
+
+def test_robot_keys_are_each_robots_own_and_shared_keys_are_not():
+    from tokensteer_proto.keys import Keys
+
+    one, two = Keys("lab"), Keys("lab", "arm-2")
+    assert one.robot == "0" and one.robot_state == "lab/tokensteer/v1/robot/0/sim/state"
+    assert two.robot_state == "lab/tokensteer/v1/robot/arm-2/sim/state" and two.for_robot("0") == one
+    assert one.policy_spec == two.policy_spec and one.health() == two.health() and one.launcher == two.launcher
+    every = one.every_robot
+    assert every.steering_tokens == "lab/tokensteer/v1/robot/*/kinematics/steering"
+    assert zenoh.KeyExpr(every.policy_infer).intersects(zenoh.KeyExpr(two.policy_infer))
+    assert one.robot_in(two.clock_sync("kinematics")) == "arm-2"
+    for bad in ("lab/tokensteer/v1/policy/spec", "other/tokensteer/v1/robot/1/sim/state", "lab/tokensteer/v1/robot/"):
+        with pytest.raises(ValueError):
+            one.robot_in(bad)
+    for robot in ("", "a/b", "*", "x$"):
+        with pytest.raises(ValueError):
+            ServiceSettings(robot=robot)

@@ -163,3 +163,20 @@ def test_the_steering_rule_is_chosen_per_request_and_recorded_in_the_trace(engin
     assert r.rule.kind == "fixed" and r.forced[:3].all()
     trace = svc.pending_traces()[-1]
     assert trace.rule.kind == "fixed" and trace.forced[:3].all() and trace.window_width == 3
+
+
+def test_each_robot_has_its_own_steering_control_and_release(engine, fast_tok):
+    svc = PolicyService(settings(), engine)
+    obs = make_obs(0, episode_id="ep")
+    svc.on_steering(tokens(fast_tok), robot="1")
+    assert svc.usable_steering(obs, robot="1")[1] == "ok"
+    assert svc.usable_steering(obs, robot="0") == (None, "none") and svc.steering is None  # robot 0 was never steered
+    svc.on_control(SteeringControl.now("t", 1, enabled=False), robot="0")
+    assert svc.usable_steering(obs, robot="1")[1] == "ok"  # another robot's control changes nothing here
+    svc.on_steering(tokens(fast_tok, seq=2), robot="2")
+    svc.on_release(SteeringRelease(stamp=time.time(), seq=3, sender="kin.test"), robot="2")
+    assert svc.usable_steering(obs, robot="2") == (None, "none") and svc.usable_steering(obs, robot="1")[1] == "ok"
+    keys = svc.keys.for_robot("1")
+    chunk = svc.on_infer(obs, key=keys.policy_infer)
+    assert chunk.valid and chunk.steered and svc.on_infer(obs, key=svc.keys.for_robot("3").policy_infer).steered is False
+    assert [robot for robot, *_ in svc._traces] == ["1", "3"]  # each trace goes out on its robot's key
