@@ -85,12 +85,15 @@ def test_compose_file_validates(tmp_path):
         pytest.fail("docker-compose is not installed; `./run test` installs it (Debian package docker-compose)")
     subprocess.run([*TOKENSTEER, "secure-init", str(tmp_path / "secure")], cwd=REPO, check=True, capture_output=True, timeout=60)
     env = {**os.environ, "TOKENSTEER_SECURE_DIR": str(tmp_path / "secure")}
-    for files in (["compose.yaml"], ["compose.yaml", "compose.gpu.yaml"], ["compose.yaml", "compose.secure.yaml"]):
+    for files in (["compose.yaml"], ["compose.yaml", "compose.gpu.yaml"], ["compose.yaml", "compose.secure.yaml"],
+                  ["compose.yaml", "compose.robots.yaml"]):
         args = [a for f in files for a in ("-f", f)]
         result = subprocess.run([tool, *args, "config"], cwd=REPO, capture_output=True, text=True, env=env)
         assert result.returncode == 0, result.stderr
         if "compose.secure.yaml" in files:
             assert "tls/router:7447" in result.stdout and "/secure/router.json5" in result.stdout
+        if "compose.robots.yaml" in files:  # robot 1: the same commands, its own id
+            assert result.stdout.count("TOKENSTEER_ROBOT") == 3 and "sim-1:" in result.stdout
 
 
 @pytest.mark.timeout(UP_S + 150)
