@@ -376,3 +376,39 @@ def test_soup_averages_only_weights_and_refuses_policies_that_differ_otherwise(t
     assert not (tmp_path / "refused").exists()
     with pytest.raises(SoupError, match="exists"):
         average([a, b], out)
+
+
+def test_soup_grows_a_shallower_ingredient_with_identity_layers_and_refuses_other_differences(tmp_path):
+    import json
+
+    import torch
+    from safetensors.torch import load_file, save_file
+    from tokensteer.training.soup import SoupError, average
+    from tokensteer_policy.policy_dir import PolicyDir
+
+    def policy(name: str, depth: int, width: int = 8) -> Path:
+        d = PolicyDir(tmp_path / name)
+        for part in d.shared_parts():
+            part.parent.mkdir(parents=True, exist_ok=True)
+            if part.suffix:
+                part.write_text(json.dumps({"depth": depth, "vision_depth": 1, "width": width}) if part == d.arch_file else "{}")
+            else:
+                part.mkdir()
+                (part / "tokenizer.json").write_text("{}")
+        tensors = {}
+        for i in range(depth):
+            tensors[f"lm.layers.{i}.self_attn.q_proj.weight"] = torch.full((2, 2), float(i + depth))
+            tensors[f"lm.layers.{i}.self_attn.o_proj.weight"] = torch.full((2, 2), float(i + depth))
+        save_file(tensors, d.weights)
+        return d.root
+
+    deep, shallow = policy("deep", 3), policy("shallow", 2)
+    with pytest.raises(SoupError, match="needs grow"):
+        average([deep, shallow], tmp_path / "refused")
+    mixed = load_file(PolicyDir(average([deep, shallow], tmp_path / "soup", grow=True)).weights)
+    assert torch.equal(mixed["lm.layers.0.self_attn.q_proj.weight"], torch.full((2, 2), 2.5))  # (3 + 2) / 2
+    # the shallow one's new layer 2: its last layer's q (3.0), its output projection zeroed
+    assert torch.equal(mixed["lm.layers.2.self_attn.q_proj.weight"], torch.full((2, 2), (5.0 + 3.0) / 2))
+    assert torch.equal(mixed["lm.layers.2.self_attn.o_proj.weight"], torch.full((2, 2), 5.0 / 2))
+    with pytest.raises(SoupError, match="arch"):
+        average([deep, policy("wide", 2, width=16)], tmp_path / "wider", grow=True)

@@ -386,12 +386,13 @@ def eval_(
 def soup(
     dirs: Annotated[list[Path], typer.Argument(help="Two or more trained policy directories (same ancestor, data and tokenizers).")],
     out: Annotated[Path, typer.Option(help="New policy directory for the averaged weights.")],
+    grow: Annotated[bool, typer.Option(help="Ingredients shallower than the first join with identity layers (e.g. a deepened fine-tune and its ancestor).")] = False,
 ) -> None:
     """Average the weights of trained policy directories (a model soup); everything else must be identical."""
     from .training.soup import SoupError, average
 
     try:
-        typer.echo(f"averaged {len(dirs)} policies into {average(dirs, out)}")
+        typer.echo(f"averaged {len(dirs)} policies into {average(dirs, out, grow=grow)}")
     except SoupError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc

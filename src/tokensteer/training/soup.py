@@ -4,12 +4,15 @@ Fine-tunes of one ancestor on the same data can each be best in different direct
 weight average often keeps the strengths of both (measured: docs/embedded-policy.md, "Run 9+10").
 Only directories that share everything but the weights can be averaged: the architecture, the
 normalisation stats and both tokenizers must be byte-identical, else a `SoupError` names what
-differs and nothing is written.
+differs and nothing is written. With `grow`, an ingredient may be shallower than the first (fewer
+Gemma or SigLIP layers, nothing else different): it joins as the first's architecture with identity
+layers (`transplant.grown_layers`) — e.g. a deepened fine-tune averaged with its ancestor.
 """
 
 from __future__ import annotations
 
 import filecmp
+import json
 import shutil
 from pathlib import Path
 
@@ -30,10 +33,23 @@ def _same(a: Path, b: Path) -> bool:
     return a.is_file() and b.is_file() and filecmp.cmp(a, b, shallow=False)
 
 
-def average(dirs: list[Path], out: Path) -> Path:
+DEPTHS = ("depth", "vision_depth")
+"""Architecture fields a grown ingredient may have fewer of."""
+
+
+def _shallower(d: PolicyDir, first: PolicyDir) -> bool:
+    """`d`'s architecture is `first`'s with fewer (or as many) layers, and nothing else different."""
+    mine, theirs = json.loads(d.arch_file.read_text()), json.loads(first.arch_file.read_text())
+    return all(mine[k] <= theirs[k] for k in DEPTHS) and {k: v for k, v in mine.items() if k not in DEPTHS} == {
+        k: v for k, v in theirs.items() if k not in DEPTHS}
+
+
+def average(dirs: list[Path], out: Path, grow: bool = False) -> Path:
     """Write to `out` a policy directory whose weights are the mean of `dirs`' (the rest copied
-    from the first); returns `out`."""
+    from the first); returns `out`. `grow`: shallower ingredients join with identity layers."""
     from safetensors.torch import load_file, save_file
+
+    from .transplant import grown_layers
 
     if len(dirs) < 2:
         raise SoupError("average needs at least two policy directories")
@@ -44,9 +60,12 @@ def average(dirs: list[Path], out: Path) -> Path:
         if not d.weights.is_file():
             raise SoupError(f"{d.root} has no {d.weights.relative_to(d.root)}")
         for mine, theirs in zip(d.shared_parts(), first.shared_parts()):  # everything but the weights
-            if not _same(theirs, mine):
-                raise SoupError(f"{mine} differs from {theirs}: only weights may differ")
+            if not _same(theirs, mine) and not (grow and mine == d.arch_file and _shallower(d, first)):
+                raise SoupError(f"{mine} differs from {theirs}: only weights may differ"
+                                + ("" if grow or mine != d.arch_file else " (a shallower ingredient needs grow)"))
     tensors = [load_file(PolicyDir(d).weights) for d in dirs]
+    if grow:
+        tensors = [tensors[0]] + [{**t, **grown_layers(tensors[0], t)} for t in tensors[1:]]
     if any(t.keys() != tensors[0].keys() for t in tensors):
         raise SoupError("the checkpoints hold different tensors")
     mean = {}
