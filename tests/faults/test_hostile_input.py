@@ -55,8 +55,10 @@ def _boundaries(d: Deployment) -> tuple[dict[str, list[str]], dict[str, list[str
     t = time.time()
     beats = {}
     d.wait_for(lambda: beats.update({h.service: h for h in d.health.since(t)}) or set(SERVICES) <= set(beats), WAIT_S, "no heartbeats")
-    subs = {s: list(beats[s].keys) for s in SERVICES}
-    served = {s: list(beats[s].served) for s in SERVICES} | {"launcher": [d.keys.launcher]}
+    # the policy declares every robot's keys (robot/*): the flood goes to this deployment's robot's
+    every, mine = d.keys.every_robot.robot_prefix + "/", d.keys.robot_prefix + "/"
+    subs = {s: [k.replace(every, mine) for k in beats[s].keys] for s in SERVICES}
+    served = {s: [k.replace(every, mine) for k in beats[s].served] for s in SERVICES} | {"launcher": [d.keys.launcher]}
     return subs, served
 
 

@@ -180,3 +180,21 @@ def test_each_robot_has_its_own_steering_control_and_release(engine, fast_tok):
     chunk = svc.on_infer(obs, key=keys.policy_infer)
     assert chunk.valid and chunk.steered and svc.on_infer(obs, key=svc.keys.for_robot("3").policy_infer).steered is False
     assert [robot for robot, *_ in svc._traces] == ["1", "3"]  # each trace goes out on its robot's key
+
+
+def test_keys_of_more_robots_than_the_policy_remembers_are_refused(engine, fast_tok):
+    from tokensteer_policy.service import MAX_ROBOTS
+
+    class Inbox:  # what the policy drains: (key, message) pairs of many robots
+        def drain_keyed(self):
+            return [(svc.keys.for_robot(f"r{i}").steering_tokens, tokens(fast_tok, seq=i + 1)) for i in range(MAX_ROBOTS + 10)]
+
+    svc = PolicyService(settings(), engine)
+    kept = svc._robot_messages(Inbox())
+    for robot, msg in kept:
+        svc.on_steering(msg, robot)
+    assert len(kept) == MAX_ROBOTS and len(svc._robots) == MAX_ROBOTS
+    assert svc.counters.snapshot()["robots_refused"] == 10
+    # a query from one more robot gets an invalid chunk saying why, and nothing is remembered
+    chunk = svc.on_infer(make_obs(0), key=svc.keys.for_robot("one-too-many").policy_infer)
+    assert not chunk.valid and "TooManyRobots" in chunk.reason and len(svc._robots) == MAX_ROBOTS

@@ -31,7 +31,7 @@ from tokensteer_proto.clock import SimClock
 from tokensteer_proto.keys import DEFAULT_ROBOT
 from tokensteer_proto.messages import (MAX_TOKENS, ActionChunk, DecodeTrace, Observation, PolicySpec, SimTime,
                                       SteeringControl, SteeringRelease, SteeringRule, SteeringTokens)
-from tokensteer_proto.errors import StaleError
+from tokensteer_proto.errors import StaleError, TokensteerError
 from tokensteer_proto.runtime import Pending, Service
 
 from .batching import InferBatch
@@ -41,6 +41,10 @@ from .settings import PolicySettings
 
 MAX_ROBOTS = 256
 """Robots one policy keeps steering state for; keys of more are refused (counted), not remembered."""
+
+
+class TooManyRobots(TokensteerError):
+    """A robot beyond MAX_ROBOTS: its messages are counted and dropped, its queries answered invalid."""
 
 
 @dataclass
@@ -136,16 +140,21 @@ class PolicyService(Service):
         out = []
         for key, msg in inbox.drain_keyed():
             robot = self.keys.robot_in(key)
-            if robot not in self._robots and len(self._robots) >= MAX_ROBOTS:
+            try:
+                self.robot(robot)
+            except TooManyRobots:
                 self.count("robots_refused")
                 continue
             out.append((robot, msg))
         return out
 
     def robot(self, robot: str = DEFAULT_ROBOT) -> RobotSteering:
-        """A robot's steering state (made with the settings' control the first time it is heard)."""
+        """A robot's steering state (made with the settings' control the first time it is heard;
+        TooManyRobots past MAX_ROBOTS)."""
         state = self._robots.get(robot)
         if state is None:
+            if len(self._robots) >= MAX_ROBOTS:
+                raise TooManyRobots(f"the policy already serves {MAX_ROBOTS} robots; robot {robot!r} is refused")
             s = self.settings
             state = self._robots[robot] = RobotSteering(s.steering_enabled, s.window_start, s.window_width, s.steering_rule)
         return state
