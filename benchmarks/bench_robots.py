@@ -14,16 +14,11 @@ episode's record equals the one-robot run's (the same seeds).
 from __future__ import annotations
 
 import argparse
-import threading
 import time
-
-import zenoh
 
 from tokensteer.experiments.run import run_trials
 from tokensteer.experiments.runner import DeploymentOptions, TrialRunner
 from tokensteer.experiments.trials import Trial, control, steer_script
-from tokensteer_proto import codec
-from tokensteer_proto.messages import ServiceHealth
 
 DIRECTIONS = ("forward", "left", "back", "right")
 SAME = ("steps", "success", "picked", "tokens_forced", "holds")
@@ -35,18 +30,10 @@ def trials(n: int, steps: int) -> list[Trial]:
 
 
 def run(robots: int, plan: list[Trial]) -> dict:
-    counters: dict[str, int] = {}
-    lock = threading.Lock()
-
-    def note(sample: zenoh.Sample) -> None:
-        health = codec.decode(sample.payload.to_bytes(), ServiceHealth)
-        with lock:
-            counters.update(health.counters)
-
     t0 = time.perf_counter()
     with DeploymentOptions(robots=robots).deployment(report=lambda line: None) as dep:
         start_s = time.perf_counter() - t0
-        sub = dep.session.declare_subscriber(dep.keys.health("policy"), note)
+        counters = dep.counters("policy")
         runners = [TrialRunner(r) for r in dep.robots]
         records: dict[str, dict] = {}
         try:
@@ -57,9 +44,9 @@ def run(robots: int, plan: list[Trial]) -> dict:
         finally:
             for r in runners:
                 r.close()
-            sub.undeclare()
-    with lock:
-        passes, rows = counters.get("batch_passes", 0), counters.get("batch_rows", 0)
+            policy = counters.latest()
+            counters.close()
+    passes, rows = policy.get("batch_passes", 0), policy.get("batch_rows", 0)
     return {"robots": robots, "start_s": start_s, "wall_s": wall, "episodes": len(records),
             "per_hour": len(records) / wall * 3600, "rows_a_pass": rows / passes if passes else 1.0,
             "holds": sum(int(r.get("holds") or 0) for r in records.values()),

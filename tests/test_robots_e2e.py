@@ -13,19 +13,14 @@ import json
 import os
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
-import numpy as np
 import pytest
-import zenoh
 
 pytest.importorskip("tokensteer_policy")
 from tokensteer.client.environment import service_definitions  # noqa: E402
 from tokensteer.experiments.run import run_trials  # noqa: E402
 from tokensteer.experiments.runner import DeploymentOptions, TrialRunner  # noqa: E402
-from tokensteer_proto import codec  # noqa: E402
-from tokensteer_proto.messages import ServiceHealth  # noqa: E402
 from tokensteer_proto.testing import wait_until  # noqa: E402
 
 from .test_experiments import _in_process, _same_episode, _trial  # noqa: E402
@@ -61,17 +56,9 @@ def _join_remotely(options: DeploymentOptions, router: list[str], namespace: str
 def test_three_robots_one_policy_each_trial_as_alone(tmp_path):
     expected = _in_process(CASES, MAX_STEPS)
     options = DeploymentOptions(robots=2)
-    policy_counters: dict[str, int] = {}
-    lock = threading.Lock()
-
-    def note(sample: zenoh.Sample) -> None:
-        health = codec.decode(sample.payload.to_bytes(), ServiceHealth)
-        with lock:
-            policy_counters.update(health.counters)
-
     with options.deployment(report=lambda line: None) as dep:
         remote = _join_remotely(options, dep.router_endpoints, dep.keys.namespace, tmp_path)
-        sub = dep.session.declare_subscriber(dep.keys.health("policy"), note)
+        counters = dep.counters("policy")
         try:
             dep.wait_ready([f"{n}-{REMOTE}" for n in ("kinematics", "intent", "sim")])
             robots = [dep.robot(0), dep.robot(1), dep.robot(REMOTE)]
@@ -83,9 +70,10 @@ def test_three_robots_one_policy_each_trial_as_alone(tmp_path):
             finally:
                 for r in runners:
                     r.close()
-            wait_until(lambda: policy_counters.get("batch_passes", 0) > 0, 10.0, "a policy heartbeat with batch counters")
+            wait_until(lambda: counters.latest().get("batch_passes", 0) > 0, 10.0, "a policy heartbeat with batch counters")
+            policy_counters = counters.latest()
         finally:
-            sub.undeclare()
+            counters.close()
             for p in remote:
                 p.terminate()
             for p in remote:

@@ -3,6 +3,7 @@ the requests every entry point makes of them, each with a deadline."""
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable
@@ -214,6 +215,10 @@ class Deployment(RobotRequests):
         raise DeploymentError(f"services not ready after {timeout_s:.0f} s: "
                               + ", ".join(f"{n}={states.get(n, 'silent')}" for n in wanted if states.get(n) != "ok"))
 
+    def counters(self, service: str) -> "HeartbeatCounters":
+        """The newest counters `service`'s heartbeats carry, kept up to date until closed."""
+        return HeartbeatCounters(self.session, self.keys, service)
+
     def policy_spec(self, timeout_s: float = SPEC_TIMEOUT_S) -> PolicySpec:
         """The policy's spec (horizon, normalisation, tokenizer, execute steps, image size)."""
         return fetch_spec(self.session, self.keys, timeout_s)
@@ -236,3 +241,27 @@ class Robot(RobotRequests):
 
     def _next(self) -> int:
         return self.deployment._next()
+
+
+class HeartbeatCounters:
+    """A service's counters as its last heartbeat said (`latest()`), followed until `close()`."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, service: str) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, int] = {}
+        self._sub = session.declare_subscriber(keys.health(service), self._note)
+
+    def _note(self, sample: zenoh.Sample) -> None:
+        try:
+            health = codec.decode(sample.payload.to_bytes(), ServiceHealth)
+        except DecodeError:
+            return
+        with self._lock:
+            self._latest = dict(health.counters)
+
+    def latest(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._latest)
+
+    def close(self) -> None:
+        self._sub.undeclare()
