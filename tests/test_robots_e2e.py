@@ -60,7 +60,7 @@ def test_three_robots_one_policy_each_trial_as_alone(tmp_path):
         remote = _join_remotely(options, dep.router_endpoints, dep.keys.namespace, tmp_path)
         counters = dep.counters("policy")
         try:
-            dep.wait_ready([f"{n}-{REMOTE}" for n in ("kinematics", "intent", "sim")])
+            dep.wait_ready([f"{n}-{REMOTE}" for n in ("kinematics", "intent", "sim")], by="instance")
             robots = [dep.robot(0), dep.robot(1), dep.robot(REMOTE)]
             runners = [TrialRunner(r) for r in robots]
             records: dict[str, dict] = {}

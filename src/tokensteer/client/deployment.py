@@ -146,7 +146,10 @@ class Deployment(RobotRequests):
                 zenoh_settings = client_settings(endpoints)
             self._session = zenoh.open(zenoh_settings.to_config())
             self.router_endpoints = endpoints
-            self.wait_ready(s.instances)
+            if s.joined:  # processes named by whoever started them: one ready process of each service
+                self.wait_ready(tuple(n for n in SERVICES if s.only is None or n in s.only))
+            else:
+                self.wait_ready(s.instances, by="instance")
         except BaseException:
             self.stop()
             raise
@@ -189,10 +192,13 @@ class Deployment(RobotRequests):
         return [self.robot(i) for i in range(self.settings.robots)]
 
     # ----- requests ---------------------------------------------------------------------------
-    def wait_ready(self, services: Iterable[str] = SERVICES, timeout_s: float = READY_TIMEOUT_S) -> None:
-        """Until every one of `services` (instances: `sim`, `sim-1`, ... as the launcher names them)
-        says `ok` in its heartbeat (kinematics: it has the policy's spec), so the first episode runs
-        like the others. Raises DeploymentError naming those that are not."""
+    def wait_ready(self, services: Iterable[str] = SERVICES, timeout_s: float = READY_TIMEOUT_S,
+                   by: str = "service") -> None:
+        """Until every one of `services` says `ok` in its heartbeat (kinematics: it has the
+        policy's spec), so the first episode runs like the others. `by="instance"`: the names are
+        processes (`sim`, `sim-1`, ... as the launcher names them); `"service"`: some process of
+        that service (a deployment started elsewhere names its processes its own way). Raises
+        DeploymentError naming those that are not."""
         wanted = tuple(services)
         states: dict[str, str] = {}
 
@@ -201,7 +207,9 @@ class Deployment(RobotRequests):
                 health = codec.decode(sample.payload.to_bytes(), ServiceHealth)
             except DecodeError:
                 return
-            states[health.instance] = health.state
+            name = health.instance if by == "instance" else health.service
+            if by == "instance" or states.get(name) != "ok":  # one ok process of a service is enough
+                states[name] = health.state
 
         sub = self.session.declare_subscriber(self.keys.health(), note)
         try:
