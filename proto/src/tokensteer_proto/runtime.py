@@ -340,9 +340,10 @@ class Service:
 
     def sync_upstream(self, request: SimTime, keys: Keys | None = None) -> None:
         """Lockstep: ask each `clock_upstream` service (of `keys`' robot, default this service's) to
-        catch up with `request.time`, then run the handlers of what has arrived. Its answer comes the way its messages do (same sender, same
-        router, same receiver: in order), so everything it published for that time is in when this
-        returns. An upstream that is not running is skipped at once (nobody serves its key)."""
+        catch up with `request.time`, then run the handlers of what has arrived. Its answer comes
+        the way its messages do (same sender, same router, same receiver: in order), so everything
+        it published for that time is in when this returns. An upstream that is not running is
+        skipped at once (nobody serves its key)."""
         for name in self.clock_upstream:
             try:
                 self.query((keys or self.keys).clock_sync(name), request, SimTime, timeout_s=self.settings.sync_timeout_s + 1.0)

@@ -7,7 +7,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -147,7 +147,7 @@ class Deployment(RobotRequests):
             self._session = zenoh.open(zenoh_settings.to_config())
             self.router_endpoints = endpoints
             if s.joined:  # processes named by whoever started them: one ready process of each service
-                self.wait_ready(tuple(n for n in SERVICES if s.only is None or n in s.only))
+                self.wait_ready(s.services)
             else:
                 self.wait_ready(s.instances, by="instance")
         except BaseException:
@@ -193,7 +193,7 @@ class Deployment(RobotRequests):
 
     # ----- requests ---------------------------------------------------------------------------
     def wait_ready(self, services: Iterable[str] = SERVICES, timeout_s: float = READY_TIMEOUT_S,
-                   by: str = "service") -> None:
+                   by: Literal["service", "instance"] = "service") -> None:
         """Until every one of `services` says `ok` in its heartbeat (kinematics: it has the
         policy's spec), so the first episode runs like the others. `by="instance"`: the names are
         processes (`sim`, `sim-1`, ... as the launcher names them); `"service"`: some process of

@@ -178,10 +178,14 @@ class DeploymentSettings:
             raise ValueError(f"robots must be 1..64, not {self.robots}")
 
     @property
+    def services(self) -> tuple[str, ...]:
+        """The services this deployment runs (`SERVICES`, those of `only`)."""
+        return tuple(n for n in SERVICES if self.only is None or n in self.only)
+
+    @property
     def instances(self) -> tuple[str, ...]:
-        """The processes this deployment runs (of `only`), one per robot for each robot service."""
-        names = [n for n in SERVICES if self.only is None or n in self.only]
-        return tuple(robot_instance(n, r) if n in ROBOT_SERVICES else n for n in names
+        """The processes this deployment runs, one per robot for each robot service."""
+        return tuple(robot_instance(n, r) if n in ROBOT_SERVICES else n for n in self.services
                      for r in range(self.robots if n in ROBOT_SERVICES else 1))
 
     @property

@@ -60,6 +60,10 @@ class RobotSteering:
     time: float = 0.0
     """On sim time: the robot's newest sim time seen (its clock, its observations)."""
 
+    def saw(self, t: float) -> None:
+        """The robot's sim time reached `t` (sim time only moves forward)."""
+        self.time = max(self.time, t)
+
 
 class PolicyService(Service):
     name = "policy"
@@ -126,7 +130,7 @@ class PolicyService(Service):
         self._apply_engine()
         if self._clocks_in is not None:
             for robot, msg in self._robot_messages(self._clocks_in):
-                self.robot(robot).time = max(self.robot(robot).time, msg.time)
+                self.robot(robot).saw(msg.time)
         for robot, msg in self._robot_messages(self._control_in):
             self.on_control(msg, robot)
         # tokens and releases in the order they were made, so a release drops only older tokens
@@ -251,7 +255,7 @@ class PolicyService(Service):
     def on_infer(self, obs: Observation, key: str | None = None) -> ActionChunk:
         """Decode one observation alone, now (`batch_window_s` = 0, and the tests); `key` the
         query's (whose robot it is; none: the default robot)."""
-        robot = self.keys.robot_in(key) if key is not None else DEFAULT_ROBOT
+        robot = self._robot_of(key)
         try:
             tok, engine, request = self._request(obs, robot)
             inference = engine.run(request)
@@ -261,7 +265,7 @@ class PolicyService(Service):
 
     def on_infer_batched(self, obs: Observation, pending: Pending, key: str | None = None) -> None:
         """Queue the observation's decode in the running batch; `poll` replies when it ends."""
-        robot = self.keys.robot_in(key) if key is not None else DEFAULT_ROBOT
+        robot = self._robot_of(key)
         row, self._next_key = self._next_key, self._next_key + 1
         try:
             tok, engine, request = self._request(obs, robot)
@@ -276,6 +280,10 @@ class PolicyService(Service):
             self._fail(old, StaleError("a newer observation of the episode came before this one was decoded"))
         self.wake()
 
+    def _robot_of(self, key: str | None) -> str:
+        """The robot a query's key is for (the default robot when called without one)."""
+        return self.keys.robot_in(key) if key is not None else DEFAULT_ROBOT
+
     def _request(self, obs: Observation, robot: str = DEFAULT_ROBOT):
         """(steering used, engine, DecodeRequest) for a robot's observation, with the steering and
         control that arrived before it."""
@@ -285,7 +293,7 @@ class PolicyService(Service):
         self._pump()
         state = self.robot(robot)
         if isinstance(self.clock, SimClock):  # the observation was taken at the robot's now
-            state.time = max(state.time, obs.stamp)
+            state.saw(obs.stamp)
         tok, why = self.usable_steering(obs, robot=robot)
         self.count(f"steering_{why}")
         ids = tok.ids.tolist() if tok is not None else []
