@@ -62,6 +62,50 @@ def test_summary_counts_sir_and_modes():
     assert g["SIR"] == 0.5 and g["modes"] == {"success": 1, "dropped": 1}
     assert g["steered_token_fraction"] == pytest.approx(8 / 80)
     assert s["latency"]["decode_ms_median"] == 45.0
+    # 1 of 2 with the Wilson interval, closed form at p = 0.5, n = 2: 0.5 ± z sqrt(p(1-p)/n + z²/4n²) / (1 + z²/n)
+    z = 1.959964
+    half = z * np.sqrt(0.25 / 2 + z**2 / 16) / (1 + z**2 / 2)
+    assert g["SIR_95"] == pytest.approx([0.5 - half, 0.5 + half], abs=1e-3)
+    assert g["success_95"] == g["SIR_95"]
+
+
+def _episodes(path: Path, outcomes: dict[tuple[int, str], bool]) -> Path:
+    """An evaluation directory with one episode per (seed, steer); an outcome is the SIR (steered) or success."""
+    import json
+
+    path.mkdir()
+    with (path / "episodes.jsonl").open("w") as f:
+        for (seed, steer), ok in outcomes.items():
+            picked = (steer if ok else "back") if steer else None
+            f.write(json.dumps(dict(task="block_bowl", instruction="i", seed=seed, steer=steer or None,
+                                    success=ok, picked_direction=picked)) + "\n")
+    return path
+
+
+def test_compare_pairs_episodes_and_tests_the_discordant_ones(tmp_path):
+    from tokensteer.training.compare import compare, table
+
+    seeds = range(10)
+    a = _episodes(tmp_path / "a", {**{(s, "left"): s < 3 for s in seeds}, **{(s, ""): True for s in seeds}})
+    b = _episodes(tmp_path / "b", {**{(s, "left"): s < 9 for s in seeds}, **{(s, ""): True for s in seeds}})
+    rows = {r.group: r for r in compare(a, b)}
+    left = rows["block_bowl steer left"]
+    assert (left.a.value, left.b.value, left.only_a, left.only_b) == (0.3, 0.9, 0, 6)
+    assert left.test.p == pytest.approx(2 * 0.5**6)  # exact McNemar: all six discordant pairs one way
+    assert rows["block_bowl"].test.p == 1.0 and rows["block_bowl"].a.value == 1.0
+    assert rows["all steered"].a.n == 10
+    assert "| block_bowl steer left | 0.30 [" in table(list(rows.values()), "A", "B")
+
+
+def test_compare_refuses_evaluations_of_different_episodes(tmp_path):
+    from tokensteer.training.compare import MismatchedEvaluations, compare
+
+    a = _episodes(tmp_path / "a", {(0, "left"): True, (1, "left"): True})
+    b = _episodes(tmp_path / "b", {(0, "left"): True, (2, "left"): True})
+    with pytest.raises(MismatchedEvaluations, match="different episodes"):
+        compare(a, b)
+    with pytest.raises(FileNotFoundError, match="not an evaluation directory"):
+        compare(a, tmp_path / "missing")
 
 
 @pytest.mark.e2e

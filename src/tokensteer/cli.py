@@ -399,6 +399,21 @@ def soup(
 
 
 @app.command()
+def compare(
+    a: Annotated[Path, typer.Argument(help="An evaluation directory (tokensteer eval --out A).")],
+    b: Annotated[Path, typer.Argument(help="An evaluation of the same episodes (tokensteer eval --out B).")],
+) -> None:
+    """Two evaluations of the same seeds side by side: rates with 95 % intervals, McNemar's exact test on the pairs."""
+    from .training.compare import MismatchedEvaluations, compare as compare_evaluations, table
+
+    try:
+        typer.echo(table(compare_evaluations(a, b), f"A ({a})", f"B ({b})"))
+    except (MismatchedEvaluations, FileNotFoundError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+
+
+@app.command()
 def diagnose(
     checkpoint: Annotated[Optional[Path], typer.Option(help="Trained policy directory; default: the embedded policy.")] = None,
     coupling_seeds: Annotated[int, typer.Option(help="Start states per direction for the coupling test (0: skip).")] = 10,

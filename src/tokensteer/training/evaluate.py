@@ -22,6 +22,8 @@ import numpy as np
 
 from tokensteer_proto.robot import CONTROL_HZ
 
+from tokensteer.experiments.stats import rate
+
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -368,6 +370,7 @@ def summarise(rows: list[dict]) -> dict:
     out = {}
     for key, rs in groups.items():
         g = {"episodes": len(rs), "success": sum(r["success"] for r in rs) / len(rs),
+             "success_95": _interval(r["success"] for r in rs),
              "progress": float(np.mean([r.get("progress", float(r["success"])) for r in rs])),
              "modes": dict(Counter(r["mode"] for r in rs)),
              "invalid_chunks": sum(sum(r["invalid"].values()) for r in rs), "chunks": sum(r["chunks"] for r in rs),
@@ -377,6 +380,7 @@ def summarise(rows: list[dict]) -> dict:
         if rs[0]["steer"]:
             d = rs[0]["steer"]
             g["SIR"] = sum(r["picked_direction"] == d for r in rs) / len(rs)
+            g["SIR_95"] = _interval(r["picked_direction"] == d for r in rs)
             g["steered_success"] = sum(r["success"] and r["picked_direction"] == d for r in rs) / len(rs)
             g["steered_token_fraction"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(sum(r["tokens"]) for r in rs))
             g["forced_per_steered_chunk"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(r.get("steered_chunks", 0) for r in rs))
@@ -396,6 +400,12 @@ def summarise(rows: list[dict]) -> dict:
                       "decodes": int(ms.size), "real_time_factor": (steps / CONTROL_HZ) / max(wall, 1e-9),
                       "tokens_mean": float(np.mean(np.concatenate([r["tokens"] for r in rows]))) if rows else 0.0}
     return out
+
+
+def _interval(flags) -> list[float]:
+    """The rate's 95 % Wilson interval, [low, high] (`tokensteer compare` pairs two evaluations)."""
+    est = rate(list(flags))
+    return [round(est.low, 3), round(est.high, 3)]
 
 
 def evaluate(cfg: EvalConfig, report=print) -> dict:
