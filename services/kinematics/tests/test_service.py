@@ -115,6 +115,9 @@ def test_intent_becomes_tokens_until_released(peer, policy_spec):
         peer.intent(None)                          # a second release of nothing announces nothing
         peer.intent("right", 0.5)
         after = peer.next_tokens()
+        while after.direction == "left":  # sent before the release; two keys' callbacks may deliver out of order
+            assert after.stamp <= release.stamp, "tokens for the released intent after its release"
+            after = peer.next_tokens()
         assert after.direction == "right" and after.stamp > release.stamp
         assert all(t.direction == "right" for t in peer.drain())
         assert svc.counters.snapshot().get("released") == 1 and peer.releases.empty()
