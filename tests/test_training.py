@@ -69,6 +69,20 @@ def test_summary_counts_sir_and_modes():
     assert g["success_95"] == g["SIR_95"]
 
 
+def test_train_config_refuses_a_device_it_cannot_train_on():
+    import torch
+
+    from tokensteer.training.train import TrainConfig
+
+    for device, why in (("tpu", "device 'tpu'"), ("gpu0", "Invalid device string"), ("meta", "cpu or cuda")):
+        with pytest.raises(ValueError, match=why):
+            TrainConfig(data=Path("unused"), out=Path("unused"), device=device)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA GPU here"):
+            TrainConfig(data=Path("unused"), out=Path("unused"), device="cuda")
+    assert TrainConfig(data=Path("unused"), out=Path("unused")).device == "cpu"
+
+
 def _episodes(path: Path, outcomes: dict[tuple[int, str], bool]) -> Path:
     """An evaluation directory with one episode per (seed, steer); an outcome is the SIR (steered) or success."""
     import json

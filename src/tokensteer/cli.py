@@ -330,6 +330,7 @@ def train(
     patch_size: Annotated[int, typer.Option(help="SigLIP patch size in pixels.")] = 16,
     shift: Annotated[int, typer.Option(help="Random image shift augmentation (pixels).")] = 3,
     threads: Annotated[int, typer.Option(help="torch CPU threads.")] = 1,
+    device: Annotated[str, typer.Option(help="torch device to train on: cpu, or cuda on a GPU.")] = "cpu",
     minutes: Annotated[Optional[float], typer.Option(help="Stop (everything saved, resumable) after this many minutes.")] = None,
     init_from: Annotated[Optional[Path], typer.Option(help="Warm start from a trained policy directory (its weights, tokenizers, stats).")] = None,
     warmup: Annotated[int, typer.Option(help="Learning-rate warm-up steps.")] = 300,
@@ -339,7 +340,7 @@ def train(
 
     cfg = TrainConfig(data=data, out=out, seed=seed, tasks=tuple(t.strip() for t in tasks.split(",")) if tasks else None, steps=steps, batch_size=batch_size, lr=lr, eval_every=eval_every,
                       patience=patience, fast_vocab=fast_vocab, width=width, depth=depth, vision_depth=vision_depth,
-                      mlp_dim=mlp_dim, patch_size=patch_size, shift=shift, threads=threads,
+                      mlp_dim=mlp_dim, patch_size=patch_size, shift=shift, threads=threads, device=device,
                       time_budget_s=None if minutes is None else minutes * 60, init_from=init_from, warmup=warmup)
     typer.echo(json.dumps(run_train(cfg, report=typer.echo), indent=2))
 

@@ -73,6 +73,10 @@ class TrainConfig:
     shift: int = 3
     """Random image translation (pixels) for augmentation; 0 turns it off."""
     threads: int = 1
+    device: str = "cpu"
+    """torch device the run trains on (`cuda` on a GPU). Checkpoints load on any device; a run
+    resumed on another device continues from the same weights and optimiser state (its batches'
+    random draws are the same, the GPU's own kernels' rounding is not)."""
     init_from: Path | None = None
     """Warm start: a trained policy directory (`PolicyDir`) whose
     weights, tokenizers and statistics are reused (new data is tokenised with the same FAST vocabulary).
@@ -87,6 +91,16 @@ class TrainConfig:
             raise ValueError("steps, batch_size and eval_every must be >= 1")
         if not 0 < self.val_fraction < 0.5:
             raise ValueError("val_fraction must be in (0, 0.5)")
+        import torch
+
+        try:
+            kind = torch.device(self.device).type
+        except RuntimeError as exc:
+            raise ValueError(f"device {self.device!r}: {exc}") from exc
+        if kind == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {self.device!r}: no CUDA GPU here (torch {torch.__version__})")
+        if kind not in ("cpu", "cuda"):
+            raise ValueError(f"device {self.device!r}: training runs on cpu or cuda")
 
     def arch(self, image_size: int):
         from tokensteer_policy.tiny import TinyArch
@@ -190,8 +204,10 @@ def _pad(seqs: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
 class Batcher:
     """Random batches of (images, prompt, action block) as torch tensors."""
 
-    def __init__(self, ext: np.ndarray, wri: np.ndarray, enc: Encoded, index: np.ndarray, shift: int, rng: np.random.Generator) -> None:
+    def __init__(self, ext: np.ndarray, wri: np.ndarray, enc: Encoded, index: np.ndarray, shift: int, rng: np.random.Generator,
+                 device: str = "cpu") -> None:
         self.ext, self.wri, self.enc, self.index, self.shift, self.rng = ext, wri, enc, index, shift, rng
+        self.device = device
 
     def _images(self, imgs: np.ndarray, augment: bool):
         import torch
@@ -211,7 +227,7 @@ class Batcher:
         e = self.enc
         pl = int(e.prompt_mask[rows].sum(1).max())
         bl = int(e.block_mask[rows].sum(1).max())
-        return {
+        batch = {
             IMAGE_FEATURES[0]: self._images(self.ext[rows], augment),
             IMAGE_FEATURES[1]: self._images(self.wri[rows], augment),
             "tokens": torch.from_numpy(e.prompt[rows, :pl]),
@@ -219,6 +235,7 @@ class Batcher:
             "block": torch.from_numpy(e.block[rows, :bl]),
             "block_mask": torch.from_numpy(e.block_mask[rows, :bl]),
         }
+        return {k: v.to(self.device) for k, v in batch.items()}
 
     def sample(self, n: int):
         return self.batch(self.rng.choice(self.index, n), augment=True)
@@ -378,7 +395,8 @@ def prepare(cfg: TrainConfig, report=print) -> Run:
     eps = np.unique(demos.episode)
     val_eps = set(rng.choice(eps, max(1, int(len(eps) * cfg.val_fraction)), replace=False).tolist())
     is_val = np.isin(demos.episode, list(val_eps))
-    batcher = Batcher(demos.exterior, demos.wrist, enc, np.flatnonzero(~is_val), cfg.shift, rng)
+    policy.to(cfg.device)
+    batcher = Batcher(demos.exterior, demos.wrist, enc, np.flatnonzero(~is_val), cfg.shift, rng, cfg.device)
     val_rows = np.random.default_rng(cfg.seed + 1).choice(np.flatnonzero(is_val), cfg.val_batches * cfg.batch_size)
     val_batches = [batcher.batch(val_rows[i * cfg.batch_size:(i + 1) * cfg.batch_size], augment=False) for i in range(cfg.val_batches)]
 
@@ -386,13 +404,13 @@ def prepare(cfg: TrainConfig, report=print) -> Run:
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / cfg.warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / cfg.steps))))
     run = Run(policy, arch, batcher, val_batches, opt, sched, History(), 0, rng, len(demos), float(enc.n_fast.mean()))
     if resume:
-        ck = torch.load(out / "last.pt", weights_only=False)
+        ck = torch.load(out / "last.pt", weights_only=False, map_location=cfg.device)
         policy.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
         run.history, run.step = History(**ck["history"]), ck["step"]
         rng.bit_generator.state = ck["rng"]
-        torch.set_rng_state(ck["torch_rng"])
+        torch.set_rng_state(ck["torch_rng"].cpu())
         report(f"[train] resumed at step {run.step} (best val {run.history.best_val:.4f} @ {run.history.best_step})")
     return run
 
