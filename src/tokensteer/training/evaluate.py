@@ -369,8 +369,8 @@ def summarise(rows: list[dict]) -> dict:
         groups.setdefault(key, []).append(r)
     out = {}
     for key, rs in groups.items():
-        g = {"episodes": len(rs), "success": sum(r["success"] for r in rs) / len(rs),
-             "success_95": _interval(r["success"] for r in rs),
+        success, success_95 = _rate(r["success"] for r in rs)
+        g = {"episodes": len(rs), "success": success, "success_95": success_95,
              "progress": float(np.mean([r.get("progress", float(r["success"])) for r in rs])),
              "modes": dict(Counter(r["mode"] for r in rs)),
              "invalid_chunks": sum(sum(r["invalid"].values()) for r in rs), "chunks": sum(r["chunks"] for r in rs),
@@ -379,8 +379,7 @@ def summarise(rows: list[dict]) -> dict:
             g["picked_direction"] = dict(Counter(str(r["picked_direction"]) for r in rs))
         if rs[0]["steer"]:
             d = rs[0]["steer"]
-            g["SIR"] = sum(r["picked_direction"] == d for r in rs) / len(rs)
-            g["SIR_95"] = _interval(r["picked_direction"] == d for r in rs)
+            g["SIR"], g["SIR_95"] = _rate(r["picked_direction"] == d for r in rs)
             g["steered_success"] = sum(r["success"] and r["picked_direction"] == d for r in rs) / len(rs)
             g["steered_token_fraction"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(sum(r["tokens"]) for r in rs))
             g["forced_per_steered_chunk"] = sum(r["steered_tokens"] for r in rs) / max(1, sum(r.get("steered_chunks", 0) for r in rs))
@@ -402,10 +401,11 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
-def _interval(flags) -> list[float]:
-    """The rate's 95 % Wilson interval, [low, high] (`tokensteer compare` pairs two evaluations)."""
+def _rate(flags) -> tuple[float, list[float]]:
+    """The fraction of true flags and its 95 % Wilson interval [low, high] (`tokensteer compare`
+    pairs two evaluations)."""
     est = rate(list(flags))
-    return [round(est.low, 3), round(est.high, 3)]
+    return est.value, [round(est.low, 3), round(est.high, 3)]
 
 
 def evaluate(cfg: EvalConfig, report=print) -> dict:
